@@ -1,0 +1,113 @@
+"""linear_system: the paper's Q-learning case study (section 5.2; Gros & Zanon 2020).
+
+True system  s+ = A_true s + B_true a + [e, 0],  e ~ U[E_LOW, E_HIGH]  (drives s_0 to its bound)
+Stage cost   L(s, a) = ½ (‖s‖² + ‖a‖² + wᵀ(max(0, lb − s) + max(0, s − ub)))
+The MPC's nominal model (A, B) is wrong and has no disturbance: θ = (V0, b, f, A, B) lets RL
+fix that (b learns the mean disturbance, V0 and f shape the cost).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import casadi as ca
+import gymnasium
+import numpy as np
+import scipy.linalg
+
+A_TRUE = np.array([[0.9, 0.35], [0.0, 1.1]])
+B_TRUE = np.array([0.0813, 0.2])
+E_LOW, E_HIGH = -0.1, 0.0  # disturbance on the first state, uniform
+A_NOMINAL = np.array([[1.0, 0.25], [0.0, 1.0]])
+B_NOMINAL = np.array([0.0312, 0.25])
+S0 = np.array([0.5, 0.5])  # default initial state
+S_LB, S_UB = np.array([0.0, -1.0]), np.array([1.0, 1.0])  # state constraints (relaxed)
+A_LB, A_UB = -1.0, 1.0  # input bounds
+VIOLATION_WEIGHT = np.array([100.0, 100.0])  # w in L(s, a)
+N_STEPS = 100  # steps per episode
+NX, NU = 2, 1
+
+
+def stage_cost(s: np.ndarray, a: np.ndarray) -> tuple[float, float]:
+    """True stage cost L(s, a) and the constraint violation Σ(max(0, lb−s) + max(0, s−ub))."""
+    violation = np.maximum(0.0, S_LB - s) + np.maximum(0.0, s - S_UB)
+    cost = 0.5 * (s @ s + a @ a + VIOLATION_WEIGHT @ violation)
+    return float(cost), float(violation.sum())
+
+
+class LinearSystemEnv(gymnasium.Env):
+    """The true linear system. obs = s (2,), action a (1,) in [-1, 1], reward = −L(s, a).
+
+    Args:
+        random_initial_state: sample s0 uniformly in [0, 1] × [-1, 1] instead of S0.
+        max_steps: episode length (truncated afterwards).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, random_initial_state: bool = False, max_steps: int = N_STEPS) -> None:
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (NX,), dtype=np.float64)
+        self.action_space = gymnasium.spaces.Box(A_LB, A_UB, (NU,), dtype=np.float64)
+        self.random_initial_state, self.max_steps = random_initial_state, max_steps
+        self.state, self.steps = S0.copy(), 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self.random_initial_state:
+            self.state = self.np_random.uniform(S_LB, S_UB)
+        else:
+            self.state = S0.copy()
+        self.steps = 0
+        return self.state.copy(), {}
+
+    def step(self, action: Any):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(NU), A_LB, A_UB)
+        cost, violation = stage_cost(self.state, a)
+        e = self.np_random.uniform(E_LOW, E_HIGH)
+        self.state = A_TRUE @ self.state + B_TRUE * a[0] + np.array([e, 0.0])
+        self.steps += 1
+        truncated = self.steps >= self.max_steps
+        info = {"stage_cost": cost, "constraint_violation": violation}
+        return self.state.copy(), -cost, False, truncated, info
+
+
+THETA_INITIAL = {
+    "V0": np.zeros(1),
+    "b": np.zeros(NX),
+    "f": np.zeros(NX + NU),
+    "A": A_NOMINAL,
+    "B": B_NOMINAL,
+}
+
+
+def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("V0", "b", "f", "A", "B"),
+             gamma: float = 0.9, theta0: dict | None = None, **options: Any):
+    """The paper's MPC (section 5.2) with nominal model x+ = A x + B u + b.
+
+        min V0 + γ^N/2 x_Nᵀ S_N x_N + Σ γ^k [ fᵀ[x_k; u_k] + ½(‖x_k‖² + ‖u_k‖² + wᵀσ_k) ]
+        s.t. lb − σ_k ≤ x_k ≤ ub + σ_k, |u_k| ≤ 1
+    S_N solves the DARE of the initial model. θ entries not in `learn` are fixed at
+    their initial value. Returns mpc_core.MPC (options go to it, e.g. tol, max_iter).
+    """
+    from mpc_core import MPC, ParametricOCP
+
+    unknown = sorted(set(learn) - set(THETA_INITIAL))
+    if unknown:
+        raise ValueError(f"unknown learnable parameters {unknown}; choose from {list(THETA_INITIAL)}")
+    values = {**THETA_INITIAL, **(theta0 or {})}
+    syms = {"V0": ca.SX.sym("V0", 1), "b": ca.SX.sym("b", NX), "f": ca.SX.sym("f", NX + NU),
+            "A": ca.SX.sym("A", NX, NX), "B": ca.SX.sym("B", NX)}
+    par = {n: (syms[n] if n in learn else ca.DM(np.atleast_1d(values[n]))) for n in syms}
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    S_N = scipy.linalg.solve_discrete_are(A_NOMINAL, B_NOMINAL.reshape(NX, NU), np.eye(NX), np.eye(NU))
+    ocp = ParametricOCP(
+        x=x, u=u, theta={n: syms[n] for n in syms if n in learn},
+        dynamics=par["A"] @ x + par["B"] * u + par["b"],
+        stage_cost=ca.dot(par["f"], ca.vertcat(x, u)) + 0.5 * (ca.sumsqr(x) + ca.sumsqr(u)),
+        terminal_cost=0.5 * ca.bilin(S_N, x, x),
+        cost_offset=par["V0"],
+        u_lb=np.full(NU, A_LB), u_ub=np.full(NU, A_UB),
+        h=ca.vertcat(S_LB - x, x - S_UB), h_weight=0.5 * np.tile(VIOLATION_WEIGHT, 2),
+        N=N, gamma=gamma,
+    )
+    return MPC(ocp, {n: values[n] for n in learn}, solver=solver, **options)
