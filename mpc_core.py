@@ -485,7 +485,7 @@ class MPC:
                              "equality": [bool(e) for e in prob.is_equality],
                              "fatrop.print_level": 0, "fatrop.tol": self.tol, "fatrop.max_iter": self.max_iter})
                 if warm:
-                    opts.update({"fatrop.warm_start_init_point": True, "fatrop.mu_init": WARM_MU_INIT})
+                    opts.update({"fatrop.mu_init": WARM_MU_INIT, "fatrop.bound_push": 1e-9, "fatrop.bound_frac": 1e-9})
             opts.update({k: v for k, v in self.solver_options.items() if k.split(".")[0] in (solver, "print_time")})
             self._solvers[key] = ca.nlpsol(f"mpc_{kind}_{solver}_{'warm' if warm else 'cold'}", solver, nlp, opts)
         return self._solvers[key]

@@ -133,6 +133,14 @@ def _column(a: ArrayLike) -> ca.DM | ca.SX | ca.MX:
     return ca.DM(np.asarray(a, dtype=float).reshape(-1, 1))
 
 
+def _link_array(value: ArrayLike, n_links: int, name: str) -> np.ndarray:
+    """Broadcast a link parameter to shape (n_links, 3)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.size not in (1, 3, 3 * n_links):
+        raise ValueError(f"{name}: expected 1, 3 or {3 * n_links} values, got shape {arr.shape}")
+    return np.broadcast_to(arr.reshape(-1, 3) if arr.size > 1 else arr, (n_links, 3)).copy()
+
+
 def _per_link(param: ArrayLike, n_links: int, name: str) -> list:
     """Split a link parameter into n_links 3-vectors (column, casadi type).
 
@@ -151,10 +159,8 @@ def _per_link(param: ArrayLike, n_links: int, name: str) -> list:
         if rows * cols == 3 * n_links and 1 in (rows, cols):
             return [vec[3 * i : 3 * i + 3] for i in range(n_links)]
     else:
-        arr = np.asarray(param, dtype=float)
-        if arr.size in (1, 3, 3 * n_links):
-            arr = np.broadcast_to(arr.reshape(-1, 3) if arr.size > 1 else arr, (n_links, 3))
-            return [ca.DM(arr[i].reshape(3, 1)) for i in range(n_links)]
+        arr = _link_array(param, n_links, name)
+        return [ca.DM(arr[i].reshape(3, 1)) for i in range(n_links)]
     raise ValueError(
         f"{name}: expected a scalar, 3 values, shape ({n_links}, 3) or {3 * n_links} values,"
         f" got shape {getattr(param, 'shape', np.shape(param))}"
@@ -299,8 +305,7 @@ def resting_state(
     """
     n_links, n_free = n_mass - 1, n_mass - 2
     p_end = np.asarray(end_position, dtype=float).reshape(3)
-    k_arr = np.broadcast_to(np.asarray(k, float).reshape(-1, 3) if np.size(k) > 1 else k, (n_links, 3))
-    l_arr = np.broadcast_to(np.asarray(l, float).reshape(-1, 3) if np.size(l) > 1 else l, (n_links, 3))
+    k_arr, l_arr = _link_array(k, n_links, "k"), _link_array(l, n_links, "l")
     m_arr = np.broadcast_to(np.asarray(m, float), (n_free,)).copy()
     w_arr = np.zeros((n_free, 3)) if w is None else np.asarray(w, float).reshape(n_free, 3)
 
@@ -433,14 +438,6 @@ def _normalize_learn(learn: Iterable[str]) -> set[str]:
     if unknown:
         raise ValueError(f"unknown learnable entries {sorted(unknown)}; choose from {LEARNABLE}")
     return chosen
-
-
-def _link_array(value: ArrayLike, n_links: int, name: str) -> np.ndarray:
-    """Broadcast a link parameter to shape (n_links, 3)."""
-    arr = np.asarray(value, dtype=float)
-    if arr.size not in (1, 3, 3 * n_links):
-        raise ValueError(f"{name}: expected 1, 3 or {3 * n_links} values, got shape {arr.shape}")
-    return np.broadcast_to(arr.reshape(-1, 3) if arr.size > 1 else arr, (n_links, 3)).copy()
 
 
 def make_mpc(
