@@ -1,0 +1,481 @@
+"""Q-learning with a parametric MPC as the action-value function (paper sections 2.3 and 5.2).
+
+The MPC scheme is the function approximator (Gros & Zanon 2020):
+    π_θ(s)    = u0* of the V-problem,         V_θ(s) its optimal cost,
+    Q_θ(s, a) = optimal cost with u0 fixed to a.
+L is a COST and the MPC minimizes it, so the TD error and the semi-gradient step on ½δ²
+(the target treated as fixed) read
+    δ = L(s, a) + γ V_θ(s+) − Q_θ(s, a),      θ ← θ + α δ ∇θQ_θ(s, a).
+∇θQ is the gradient of the Lagrangian at the Q-solution (no extra solve, no finite differences).
+
+The MPC is the paper's: env linear_system, N = 40, γ = 0.9 (the same γ in the MPC and in δ),
+θ = (V0, b, f, A, B) from their initial values, 30 episodes × 100 steps, one update per episode
+with the mean of δ ∇θQ over its steps (as the paper's published example does). The learning
+settings differ from the paper's, because its stated ones do not reproduce its result here:
+    paper (--learning-rate 1e-4 --exploration-noise 0 --no-anneal-lr --max-grad-norm 0), seed 1:
+        θ barely moves (b_0 = -0.0024, V0 = 0.0020 after 30 episodes), 32-53 violating steps in
+        every episode, cost 81.9 → 85.7. The mean TD error is +0.66 per step (the nominal model
+        predicts none of the violations' cost). V0 would absorb such an offset, but it enters
+        δ only as -(1 - γ) V0, and the parameters with larger ∂Q/∂θ take the offset instead:
+        the mean update direction is +1.48 ± 0.44 for b_1 (a steady drift), -0.81 ± 1.30 for
+        b_0 (no clear signal), +0.67 for V0. Per-step updates with α = 1e-4 diverge.
+    defaults here: α = 2e-2 annealed linearly towards 0 (α_e = α (1 - e/30), as CleanRL's
+        --anneal-lr), each update direction clipped to norm 1 (only the first 2-8 updates, whose
+        violations give norms of 2-9, are clipped; later norms are ≈ 0.05), Gaussian exploration
+        noise of std 0.3 decaying linearly to 0 at episode 20, so episodes 20-29 are greedy.
+Measured with the defaults, seeds 1-5: episode cost 83-106 → 5.8-7.6 (episode 29), no violating
+step in episodes 20-29 nor in the final evaluation, b_0 → -0.069 to -0.081 (the disturbance
+mean is -0.05; the paper: b "slightly exceeds" it), 30-55 s wall time.
+The margin beyond -0.05 is what removes the last violations, and it has a price: near the
+Q-learning fixed point (constant α: b_0 ≈ -0.055 to -0.06) about 0.1-0.3 steps per episode
+violate x_0 ≥ 0 by less than 0.005, which under L's exact penalty (w = 100) costs less than
+backing off further (greedy evaluation of one learned θ with b_0 set to -0.055: cost 5.0, to
+-0.07: 6.6, over 8 episodes). Exploration drives b_0 to the conservative side and annealing α
+keeps it there, so the zero-violation result rests on the schedule, not on convergence.
+
+Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/training.csv;
+`--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
+cost and the number of steps with a constraint violation; the extra last row (episode =
+total_episodes) is the final evaluation of the learned θ (no learning, no noise, fixed seed),
+as episode_30 in the paper's figures.
+
+    python mpc_q_learning.py --plot                         # the paper's case study
+    python mpc_q_learning.py --learning-rate 1e-4 --exploration-noise 0 --no-anneal-lr --max-grad-norm 0
+    python mpc_q_learning.py --update step --learning-rate 1e-6   # one update per step
+    python mpc_q_learning.py --env chain_mass --n-mass 3 --horizon 20
+    python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
+"""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import csv
+import random
+import re
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs
+from mpc_core import MPC, Solution
+
+EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
+
+# Per-env defaults used when the corresponding Args field is None.
+ENV_DEFAULTS = {
+    "linear_system": dict(horizon=40, learning_rate=2e-2, learn=("V0", "b", "f", "A", "B"), length_kwarg="max_steps"),
+    "chain_mass": dict(horizon=20, learning_rate=0.1, learn=("Q", "R", "k", "l", "d"),
+                       length_kwarg="max_episode_steps"),
+}
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (env disturbances, exploration noise, replay sampling)"""
+    env: str = "linear_system"
+    """the task: linear_system (the paper's case study) or chain_mass"""
+    n_mass: int = 3
+    """chain_mass only: number of balls"""
+    horizon: int | None = None
+    """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
+    solver: str = "ipopt"
+    """NLP solver of the MPC: ipopt or fatrop"""
+    learn: tuple[str, ...] | None = None
+    """learnable θ blocks passed to the env's make_mpc (None: V0 b f A B for linear_system,
+    Q R k l d for chain_mass)"""
+    gamma: float = 0.9
+    """discount factor (of the TD target and of the MPC cost)"""
+    total_episodes: int = 30
+    """number of training episodes"""
+    episode_length: int = 100
+    """environment steps per episode"""
+    learning_rate: float | None = None
+    """initial step size α of θ ← θ + α δ ∇θQ (None: 2e-2 for linear_system, 0.1 for chain_mass;
+    the paper states 1e-4, see the module docstring)"""
+    anneal_lr: bool = True
+    """anneal α linearly per episode: α_e = α (1 − e / total_episodes)"""
+    max_grad_norm: float = 1.0
+    """clip the Euclidean norm of each update direction mean(δ ∇θQ) to this value (0: no clipping)"""
+    update: Literal["step", "episode"] = "episode"
+    """'step': one update after every environment step; 'episode': one update at the end of
+    each episode with the mean of δ ∇θQ over the episode (or over a replay batch)"""
+    buffer_size: int = 0
+    """replay buffer size; 0 disables replay (updates use the latest transition(s))"""
+    batch_size: int = 16
+    """transitions per update when replaying; each is re-solved under the current θ"""
+    learning_starts: int = 100
+    """with replay: environment steps before the first update"""
+    exploration_noise: float = 0.3
+    """std of Gaussian noise added to π(s) (in units of the action bounds' half width)"""
+    exploration_noise_final: float | None = 0.0
+    """if set, the noise std decays linearly to this value (None: constant noise)"""
+    exploration_fraction: float = 2 / 3
+    """fraction of the training episodes over which the noise decays"""
+    final_eval: bool = True
+    """run one more episode with the learned θ and no learning (row total_episodes)"""
+    save_model: bool = False
+    """save θ (by name) to runs/{run_name}/{exp_name}.cleanrl_model"""
+    load_model: str | None = None
+    """start from the θ saved in this file (with --total-episodes 0: evaluate it)"""
+    plot: bool = False
+    """draw the paper's two figures from the CSVs (PNG files in runs/{run_name}/)"""
+    runs_dir: str = "runs"
+    """directory that receives runs/{run_name}/"""
+    progress_bar: bool = True
+    """show a tqdm progress bar over episodes"""
+
+
+@dataclass
+class Transition:
+    """One environment step, with the solutions that warm-start its re-solves."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    cost: float
+    next_obs: np.ndarray
+    terminated: bool
+    sol_q: Solution
+    sol_v_next: Solution
+
+
+@dataclass
+class Timer:
+    """Accumulated wall time [s] of the pieces of a step."""
+
+    v_solve: float = 0.0
+    q_solve: float = 0.0
+    gradient: float = 0.0
+    total: float = 0.0
+    n_gradients: int = 0
+    solve_times: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+
+    def solve(self, mpc: MPC, kind: str, *args, **kwargs) -> Solution:
+        t0 = time.perf_counter()
+        sol = mpc.solve(*args, **kwargs)
+        elapsed = time.perf_counter() - t0
+        if kind == "V":
+            self.v_solve += elapsed
+        else:
+            self.q_solve += elapsed
+        self.solve_times.append(sol.solve_time)
+        self.iterations.append(sol.iterations)
+        return sol
+
+
+def td_error(mpc: MPC, tr: Transition, gamma: float, timer: Timer) -> tuple[float, np.ndarray] | None:
+    """δ and ∇θQ(s, a) from the transition's solutions; None if a solve failed (skip it)."""
+    if not tr.sol_q.success or not (tr.terminated or tr.sol_v_next.success):
+        return None
+    v_next = 0.0 if tr.terminated else tr.sol_v_next.value
+    delta = tr.cost + gamma * v_next - tr.sol_q.value
+    t0 = time.perf_counter()
+    grad_q = mpc.value_gradient(tr.sol_q)
+    timer.gradient += time.perf_counter() - t0
+    timer.n_gradients += 1
+    return delta, grad_q
+
+
+def resolve(mpc: MPC, tr: Transition, timer: Timer) -> Transition:
+    """Q(s, a) and V(s+) under the current θ, warm-started from the stored solutions."""
+    tr.sol_q = timer.solve(mpc, "Q", tr.obs, action=tr.action, warm_start=tr.sol_q)
+    if not tr.terminated:
+        tr.sol_v_next = timer.solve(mpc, "V", tr.next_obs, warm_start=tr.sol_v_next)
+    return tr
+
+
+def batch_update(mpc: MPC, batch: list[Transition], gamma: float, learning_rate: float,
+                 timer: Timer, max_grad_norm: float = 0.0) -> tuple[list[float], int, float]:
+    """θ ← θ + α g with g = mean_i(δ_i ∇θQ_i) over the batch, ‖g‖ clipped to max_grad_norm
+    (if > 0). Returns the δ_i used, the skipped count and ‖g‖ before clipping."""
+    deltas, step, skipped = [], np.zeros(mpc.n_theta), 0
+    for tr in batch:
+        result = td_error(mpc, tr, gamma, timer)
+        if result is None:
+            skipped += 1
+            continue
+        deltas.append(result[0])
+        step += result[0] * result[1]
+    if not deltas:
+        return deltas, skipped, 0.0
+    step /= len(deltas)
+    norm = float(np.linalg.norm(step))
+    if 0.0 < max_grad_norm < norm:
+        step *= max_grad_norm / norm
+    mpc.theta = mpc.theta + learning_rate * step
+    return deltas, skipped, norm
+
+
+def linear_schedule(start: float, end: float, duration: float, t: int) -> float:
+    """start at t = 0, linearly to end at t = duration, end afterwards."""
+    if duration <= 0:
+        return end
+    slope = (end - start) / duration
+    return max(slope * t + start, min(start, end)) if slope < 0 else min(slope * t + start, max(start, end))
+
+
+def write_csv(path: str, header: list[str], rows: list[list]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(rows)
+
+
+def plot_run(run_dir: str) -> list[str]:
+    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def read(path: str) -> dict[str, np.ndarray]:
+        data = np.genfromtxt(path, delimiter=",", names=True)
+        return {name: np.atleast_1d(data[name]) for name in data.dtype.names}
+
+    training = read(os.path.join(run_dir, "training.csv"))
+    episodes = training["episode"].astype(int)
+    first, last = (read(os.path.join(run_dir, "episodes", f"episode_{i}.csv")) for i in (episodes[0], episodes[-1]))
+    states = [c for c in first if re.fullmatch(r"x_\d+", c)]
+    inputs = [c for c in first if re.fullmatch(r"u(_\d+)?", c)]
+    state_panels = [[c] for c in states] if len(states) <= 4 else [states]
+    panels = state_panels + [inputs, ["cost"]]
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(7, 1.8 * len(panels)))
+    for ax, cols in zip(axes, panels):
+        for data, color, label in ((first, "C0", f"episode {episodes[0]}"), (last, "C1", f"episode {episodes[-1]}")):
+            for j, c in enumerate(cols):
+                ax.plot(data["k"], data[c], color=color, alpha=1.0 if j == 0 else 0.6,
+                        label=label if j == 0 else None)
+        ax.set_ylabel(cols[0] if len(cols) == 1 else ("states" if cols is states else "inputs"))
+        ax.grid(True)
+    axes[-1].set_yscale("log")
+    axes[-1].set_ylabel("L")
+    axes[-1].set_xlabel("k")
+    axes[0].legend()
+    fig.tight_layout()
+    episodes_png = os.path.join(run_dir, "episodes_before_after.png")
+    fig.savefig(episodes_png, dpi=120)
+    plt.close(fig)
+
+    theta_cols = [c for c in training if c not in ("episode", "cost", "violations")]
+    groups: dict[str, list[str]] = {}
+    for c in theta_cols:
+        groups.setdefault(re.sub(r"(_\d+)+$", "", c), []).append(c)
+    fig, axes = plt.subplots(len(groups) + 1, 1, sharex=True, figsize=(7, 1.8 * (len(groups) + 1)))
+    for ax, (base, cols) in zip(axes, groups.items()):
+        for c in cols:
+            ax.plot(episodes, training[c], label=c)
+        ax.set_ylabel(base)
+        ax.grid(True)
+        if len(cols) <= 6:
+            ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5))
+    axes[-1].plot(episodes, training["cost"])
+    axes[-1].set_yscale("log")
+    axes[-1].set_ylabel("J (episode cost)")
+    axes[-1].set_xlabel("episode")
+    axes[-1].grid(True)
+    fig.tight_layout()
+    training_png = os.path.join(run_dir, "training.png")
+    fig.savefig(training_png, dpi=120)
+    plt.close(fig)
+    return [episodes_png, training_png]
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(1)
+    if args.env not in ENV_DEFAULTS:
+        raise ValueError(f"unknown env {args.env!r}; known envs: {', '.join(ENV_DEFAULTS)}")
+    defaults = ENV_DEFAULTS[args.env]
+    horizon = args.horizon or defaults["horizon"]
+    learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
+    learn = args.learn or defaults["learn"]
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
+    writer = SummaryWriter(run_dir)
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
+    )
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+
+    env_kwargs = {defaults["length_kwarg"]: args.episode_length}
+    env_kwargs.update({"n_mass": args.n_mass} if args.env == "chain_mass" else {})
+    mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
+    env = envs.make_env(args.env, **env_kwargs)
+    mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+    if args.load_model:
+        saved = torch.load(args.load_model, weights_only=False)
+        if list(saved["theta"]) != mpc.theta_names:
+            raise ValueError(f"{args.load_model} holds θ entries {list(saved['theta'])}, the MPC has {mpc.theta_names}")
+        mpc.theta = np.array(list(saved["theta"].values()))
+    a_low, a_high = env.action_space.low, env.action_space.high
+
+    # TRY NOT TO MODIFY: start the game
+    start_time = time.time()
+    timer = Timer()
+    buffer: deque[Transition] = deque(maxlen=max(args.buffer_size, 1))
+    training_rows, global_step, total_failures, total_skipped, total_clipped = [], 0, 0, 0, 0
+    episode_costs, episode_violations = [], []
+    sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
+    n_episodes = args.total_episodes + (1 if args.final_eval else 0)
+    for episode in tqdm(range(n_episodes), desc="episodes", disable=not args.progress_bar):
+        episode_start = time.perf_counter()
+        learning = episode < args.total_episodes
+        theta_at_start = mpc.theta
+        if learning:
+            obs, _ = env.reset(seed=args.seed if episode == 0 else None)
+        else:  # the same disturbances for every evaluation of the same seed
+            obs, _ = env.reset(seed=args.seed + EVAL_SEED_OFFSET)
+        sol_v = timer.solve(mpc, "V", obs, warm_start=sol_v_start)
+        sol_v_start = sol_v
+        rows, deltas, episode_batch = [], [], []
+        final_noise = args.exploration_noise if args.exploration_noise_final is None else args.exploration_noise_final
+        noise_std = linear_schedule(args.exploration_noise, final_noise,
+                                    args.exploration_fraction * args.total_episodes, episode) if learning else 0.0
+        alpha = learning_rate * (1.0 - episode / args.total_episodes) if args.anneal_lr and learning else learning_rate
+        n_failures = int(not sol_v.success)
+        n_skipped, update_norms = 0, []
+
+        def update(batch: list[Transition]) -> None:
+            nonlocal n_skipped
+            d, skipped, norm = batch_update(mpc, batch, args.gamma, alpha, timer, args.max_grad_norm)
+            deltas.extend(d)
+            n_skipped += skipped
+            if d:
+                update_norms.append(norm)
+
+        solves_before, gradients_before = len(timer.solve_times), timer.gradient
+        done = False
+        while not done:
+            action = sol_v.u0
+            if noise_std > 0.0:
+                noise = rng.normal(0.0, noise_std, action.shape) * (a_high - a_low) / 2
+                action = np.clip(action + noise, a_low, a_high)
+            sol_q = timer.solve(mpc, "Q", obs, action=action, warm_start=sol_v)
+            next_obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            # V(s+) is also the policy solve of the next step. With per-step updates θ changes
+            # after it, so the next action lags θ by one update (an O(α) difference).
+            sol_v_next = timer.solve(mpc, "V", next_obs, warm_start=mpc.shift(sol_v))
+            n_failures += int(not sol_q.success) + int(not sol_v_next.success)
+            tr = Transition(obs, action, info["stage_cost"], next_obs, terminated, sol_q, sol_v_next)
+            rows.append([len(rows), *obs, *action, info["stage_cost"], info["constraint_violation"] > 0.0])
+
+            if learning and args.buffer_size > 0:
+                buffer.append(tr)
+                if args.update == "step" and global_step >= args.learning_starts:
+                    idx = rng.choice(len(buffer), size=min(args.batch_size, len(buffer)), replace=False)
+                    update([resolve(mpc, buffer[i], timer) for i in idx])
+            elif learning and args.update == "step":
+                update([tr])
+            elif learning:
+                episode_batch.append(tr)
+            else:  # evaluation: TD error of the learned θ, no update
+                result = td_error(mpc, tr, args.gamma, timer)
+                deltas += [] if result is None else [result[0]]
+
+            obs, sol_v = next_obs, sol_v_next
+            global_step += int(learning)
+
+        if learning and args.update == "episode":
+            if args.buffer_size > 0 and global_step >= args.learning_starts:
+                idx = rng.choice(len(buffer), size=min(args.batch_size, len(buffer)), replace=False)
+                episode_batch = [resolve(mpc, buffer[i], timer) for i in idx]
+            update(episode_batch)
+
+        episode_cost = float(sum(r[-2] for r in rows))
+        violations = int(sum(r[-1] for r in rows))
+        episode_costs.append(episode_cost)
+        episode_violations.append(violations)
+        total_failures += n_failures
+        total_skipped += n_skipped
+        n_clipped = sum(norm > args.max_grad_norm for norm in update_norms) if args.max_grad_norm > 0 else 0
+        total_clipped += n_clipped
+        nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
+        header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
+        write_csv(os.path.join(run_dir, "episodes", f"episode_{episode}.csv"), header, [r[:-1] for r in rows])
+        training_rows.append([episode, *theta_at_start, episode_cost, violations])
+
+        prefix = "charts" if learning else "eval"
+        writer.add_scalar(f"{prefix}/episodic_return", -episode_cost, global_step)
+        writer.add_scalar(f"{prefix}/episodic_cost", episode_cost, global_step)
+        writer.add_scalar(f"{prefix}/episodic_length", len(rows), global_step)
+        writer.add_scalar(f"{prefix}/constraint_violations", violations, global_step)
+        if learning:
+            writer.add_scalar("charts/exploration_noise", noise_std, global_step)
+            writer.add_scalar("charts/learning_rate", alpha, global_step)
+        if update_norms:
+            writer.add_scalar("losses/update_norm", float(np.mean(update_norms)), global_step)
+            writer.add_scalar("losses/clipped_updates", n_clipped, global_step)
+        if deltas:
+            writer.add_scalar(f"losses/td_error{'' if learning else '_eval'}", float(np.mean(deltas)), global_step)
+            writer.add_scalar(f"losses/td_loss{'' if learning else '_eval'}", float(np.mean(np.square(deltas)) / 2),
+                              global_step)
+        episode_solves = slice(solves_before, None)
+        writer.add_scalar("mpc/solve_time", float(np.mean(timer.solve_times[episode_solves])), global_step)
+        writer.add_scalar("mpc/iterations", float(np.mean(timer.iterations[episode_solves])), global_step)
+        writer.add_scalar("mpc/failures", n_failures, global_step)
+        writer.add_scalar("mpc/skipped_updates", n_skipped, global_step)
+        writer.add_scalar("mpc/sensitivity_time", (timer.gradient - gradients_before) / max(len(rows), 1), global_step)
+        for name, value in zip(mpc.theta_names, mpc.theta):
+            writer.add_scalar(f"theta/{name}", value, global_step)
+        writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+        timer.total += time.perf_counter() - episode_start
+
+    write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
+    if args.save_model:
+        model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
+        torch.save({"theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": hyperparameters}, model_path)
+        print(f"model saved to {model_path}")
+    figures = plot_run(run_dir) if args.plot else []
+    writer.close()
+    env.close()
+
+    n_steps = global_step + (len(rows) if args.final_eval else 0)
+    solves = timer.v_solve + timer.q_solve
+    rest = timer.total - solves - timer.gradient
+    summary = {
+        "run_dir": run_dir, "episode_costs": episode_costs, "episode_violations": episode_violations,
+        "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "failures": total_failures,
+        "skipped_updates": total_skipped, "clipped_updates": total_clipped,
+        "wall_time": time.time() - start_time, "n_steps": n_steps,
+        "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
+                          "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
+        "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
+        "figures": figures,
+    }
+    tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
+    print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
+    n_train = args.total_episodes
+    costs_note = (f"episode cost first {episode_costs[0]:.3f}, last training {episode_costs[n_train - 1]:.3f}"
+                  if n_train > 0 else "no training")
+    if args.final_eval:
+        costs_note += f", final evaluation {episode_costs[-1]:.3f}"
+    print(f"{costs_note} | violations per episode "
+          f"{episode_violations} | failed solves {total_failures}, skipped updates {total_skipped}, "
+          f"clipped updates {total_clipped} | "
+          f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
+          f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "
+          f"wall time {summary['wall_time']:.1f} s")
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
