@@ -18,6 +18,8 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import multiprocessing
+import os
+import tempfile
 import time
 from typing import Any, Mapping, Sequence
 
@@ -26,10 +28,12 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-SOLVERS = ("ipopt", "fatrop")  # names accepted by MPC(..., solver=...)
+SOLVERS = ("ipopt", "fatrop", "sqp_hpipm")  # names accepted by MPC(..., solver=...)
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
 DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
+HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
+HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -229,12 +233,36 @@ class Solution:
 
 @dataclasses.dataclass
 class _KKT:
-    """The factorized reduced KKT system of one solution (see MPC.kkt_system)."""
+    """The KKT system of one solution at its active set (see MPC.kkt_system).
 
-    matrix: sp.csc_matrix  # K = [[H_FF, J_EFᵀ], [J_EF, 0]]
-    rhs_theta: sp.csc_matrix  # R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ]
-    u0_rows: np.ndarray  # for each u0 component, its row in K, or -1 if at an active bound
-    lu: Any  # scipy SuperLU of `matrix`, or None if it was singular
+    policy_jacobian / policy_vjp solve with the stage-wise system of _StageKKT (a Riccati
+    recursion, or one sparse LU `full_lu` of the full masked matrix when the recursion does
+    not apply); the reduced matrix K and its θ right-hand sides R are built only when
+    MPC.kkt_system asks for them (inspection, benchmarks), and `lu` factorizes K on access.
+    """
+
+    free: np.ndarray  # (nw,) bool: variable not at an active bound
+    keep_rows: np.ndarray  # (ng,) bool: equality or active inequality
+    lam_g_clean: np.ndarray  # multipliers with the inactive ones set to zero
+    full_lu: Any = None  # SuperLU of the full masked matrix, or None if singular
+    full_factorized: bool = False
+    stage_blocks: tuple | None = None  # nonzeros of the stage blocks (_StageKKT.blocks)
+    matrix: sp.csc_matrix | None = None  # K = [[H_FF, J_EFᵀ], [J_EF, 0]]
+    rhs_theta: sp.csc_matrix | None = None  # R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ]
+    u0_rows: np.ndarray | None = None  # for each u0 component, its row in K, or -1 if at an active bound
+    _lu: Any = None
+    _lu_done: bool = False
+
+    @property
+    def lu(self) -> Any:
+        """scipy SuperLU of the reduced `matrix`, or None if it is singular."""
+        if not self._lu_done:
+            try:
+                self._lu = spla.splu(self.matrix, permc_spec="COLAMD")
+            except RuntimeError:  # singular reduced KKT matrix (e.g. LICQ fails)
+                self._lu = None
+            self._lu_done = True
+        return self._lu
 
 
 # --------------------------------------------------------------------------------------
@@ -324,16 +352,320 @@ class _Transcription:
         lagrangian = self.f + ca.dot(lam_g, self.g)
         n_s, n_a, n_theta = nx, nu, ocp.theta_flat.numel()
         theta_in_P = slice(n_s + n_a, n_s + n_a + n_theta)
-        grad_w = ca.gradient(lagrangian, self.w)
-        self.kkt_blocks = ca.Function(
-            "kkt_blocks", [self.w, lam_g, self.P],
-            [ca.hessian(lagrangian, self.w)[0], ca.jacobian(self.g, self.w),
-             ca.jacobian(grad_w, ocp.theta_flat), ca.jacobian(self.g, ocp.theta_flat)],
-            ["w", "lam_g", "P"], ["H", "J", "H_theta", "J_theta"])
+        self._lagrangian, self._lam_g = lagrangian, lam_g
+        self._kkt_blocks: ca.Function | None = None
         self.lagrangian_gradient = ca.Function(
             "lagrangian_gradient_P", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.P)])
         self.constraints = ca.Function("constraints", [self.w, self.P], [self.g, self.f])
         self.theta_in_P = theta_in_P
+        self.ocp = ocp
+        self._stage_kkt: dict[bool, _StageKKT] = {}
+
+    @property
+    def kkt_blocks(self) -> ca.Function:
+        """(w, lam_g, P) -> whole-NLP H, J, ∂∇L/∂θ, ∂g/∂θ (built on first use: it takes seconds)."""
+        if self._kkt_blocks is None:
+            grad_w = ca.gradient(self._lagrangian, self.w)
+            theta = self.ocp.theta_flat
+            self._kkt_blocks = ca.Function(
+                "kkt_blocks", [self.w, self._lam_g, self.P],
+                [ca.hessian(self._lagrangian, self.w)[0], ca.jacobian(self.g, self.w),
+                 ca.jacobian(grad_w, theta), ca.jacobian(self.g, theta)],
+                ["w", "lam_g", "P"], ["H", "J", "H_theta", "J_theta"])
+        return self._kkt_blocks
+
+    def stage_kkt(self, jit: bool = False) -> "_StageKKT":
+        """The per-stage KKT assembly of this transcription (built on first use)."""
+        if jit not in self._stage_kkt:
+            self._stage_kkt[jit] = _StageKKT(self.ocp, self, jit)
+        return self._stage_kkt[jit]
+
+
+JIT_FLAGS = ["-O1"]  # C compiler flags for jit-compiled per-stage Functions
+_JIT_DIR: str | None = None  # one temporary folder per process for the generated C and .so files
+
+
+def _jit_options() -> dict:
+    """CasADi jit options that keep the generated files out of the working directory."""
+    global _JIT_DIR
+    if _JIT_DIR is None:
+        _JIT_DIR = tempfile.mkdtemp(prefix="mpc_core_jit_")
+    return {"jit": True, "compiler": "shell",
+            "jit_options": {"flags": JIT_FLAGS, "verbose": False, "directory": _JIT_DIR + os.sep}}
+
+
+def _stage_function(name: str, inputs: list, outputs: list, jit: bool) -> ca.Function:
+    """A per-stage Function; with jit, compiled by the C compiler when one is available."""
+    fn = ca.Function(name, inputs, outputs)
+    if not jit:
+        return fn
+    try:
+        compiled = ca.Function(name, inputs, outputs, _jit_options())
+        compiled(*[np.zeros(i.shape) for i in inputs])  # compile now; fails without a compiler
+        return compiled
+    except Exception as err:  # noqa: BLE001  (no compiler: CasADi's virtual machine)
+        import warnings
+
+        warnings.warn(f"jit compilation of {name} failed ({str(err).splitlines()[0][:120]}); using CasADi's VM")
+        return fn
+
+
+def _nonzeros(m: ca.SX) -> ca.SX:
+    """The structural nonzeros of m (CCS order) as a dense column."""
+    return ca.vertcat(*m.nonzeros()) if m.nnz() else ca.SX(0, 1)
+
+
+class _StageKKT:
+    """The full KKT matrix of a _Transcription, assembled from per-stage blocks.
+
+    Unknowns are [w, λ] in the transcription's order. The Lagrangian is a sum of stage terms
+    (stage k: variables z_k = [x_k, u_k, σ_k], constraints [gap_k, h_k]; x_{k+1} enters gap_k
+    linearly), so its Hessian is block diagonal and each constraint block touches one stage:
+    one mapped Function evaluates all stage blocks, optionally as compiled C code. The pattern
+    is fixed; the active set enters by masking: a variable at an active bound gets an identity
+    row and column, a dropped inequality row a −identity one. The solution of this system
+    equals that of the reduced system of `MPC.kkt_system` (masked unknowns are zero).
+    The θ-derivative of the KKT residual is never formed: vᵀ(∂KKT/∂θ) is one adjoint
+    evaluation per stage (Jacobian-times-vector).
+    """
+
+    def __init__(self, ocp: ParametricOCP, prob: _Transcription, jit: bool) -> None:
+        nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
+        th, pp = ocp.theta_flat, ocp.p_flat
+        sig, sigN = ca.SX.sym("sigma", nh), ca.SX.sym("sigma_N", nhf)
+        lam, lamN = ca.SX.sym("lam", nx + nh), ca.SX.sym("lam_N", nhf)
+        c = ca.SX.sym("discount")
+        z, zN = ca.vertcat(ocp.x, ocp.u, sig), ca.vertcat(ocp.x, sigN)
+        cons = ca.vertcat(-ocp.dynamics, ocp.h - sig)  # gap_k = x_{k+1} - f: its z-dependent part
+        consN = ocp.h_terminal - sigN
+        penalty = ca.dot(ocp.h_weight, sig) + 0.5 * ca.dot(ocp.h_quadratic_weight, sig**2)
+        penaltyN = ca.dot(ocp.h_terminal_weight, sigN) + 0.5 * ca.dot(ocp.h_terminal_quadratic_weight, sigN**2)
+        lag = c * (ocp.stage_cost + penalty) + ca.dot(lam, cons)
+        lagN = c * (ocp.terminal_cost + penaltyN) + ca.dot(lamN, consN)
+        H, J = ca.hessian(lag, z)[0], ca.jacobian(cons, z)
+        HN, JN = ca.hessian(lagN, zN)[0], ca.jacobian(consN, zN)
+        dz, dlam = ca.SX.sym("dz", z.numel()), ca.SX.sym("dlam", nx + nh)
+        dzN, dlamN = ca.SX.sym("dz_N", zN.numel()), ca.SX.sym("dlam_N", nhf)
+        adj = ca.gradient(ca.dot(dz, ca.gradient(lag, z)) + ca.dot(dlam, cons), th)
+        adjN = ca.gradient(ca.dot(dzN, ca.gradient(lagN, zN)) + ca.dot(dlamN, consN), th)
+
+        self._sym = dict(z=z, zN=zN, lam=lam, lamN=lamN, th=th, pp=pp, c=c, H=H, J=J, HN=HN, JN=JN,
+                         lag=lag, lagN=lagN, cons=cons, consN=consN)
+        self._jit, self._pipelines = jit, {}
+        stage = _stage_function("stage_kkt", [z, lam, th, pp, c], [_nonzeros(H), _nonzeros(J)], jit)
+        terminal = _stage_function("terminal_kkt", [zN, lamN, th, pp, c], [_nonzeros(HN), _nonzeros(JN)], jit)
+        stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
+        terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
+        self.stage_map = stage.map(N)
+        self.stage_adj_map = stage_adj.map(N, [False] * 7, [True])  # summed over the stages
+        self.terminal, self.terminal_adj = terminal, terminal_adj
+        self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
+        self.discountN = ocp.gamma**N
+        self.theta_in_P, self.p_in_P = prob.theta_in_P, slice(prob.theta_in_P.stop, None)
+        self._n_P = prob.P.numel()
+
+        nw, ng = prob.nw, prob.ng
+        self.nw, self.n = nw, nw + ng
+        # Stage-wise index maps: columns are stages.
+        self.var_idx = np.concatenate([prob.idx_x[:N], prob.idx_u, prob.idx_sig], axis=1).T  # (nz, N)
+        self.con_idx = np.concatenate([prob.idx_gap, prob.idx_h], axis=1).T  # (nx + nh, N)
+        self.varN_idx = np.concatenate([prob.idx_x[N], prob.idx_sigN])
+        self.conN_idx = np.asarray(prob.idx_hN)
+
+        rows, cols, src = [], [], []  # entries of K: row, column, position in the value vector
+        offset = 0
+
+        def add_block(sparsity: ca.Sparsity, row_map: np.ndarray, col_map: np.ndarray, transpose: bool) -> None:
+            """Entries of a stage block: local (i, j) -> (row_map[i, k], col_map[j, k]), value per stage."""
+            nonlocal offset
+            i, j = (np.asarray(a, int) for a in sparsity.get_triplet())
+            nnz = i.size
+            stages = row_map.shape[1]
+            r = row_map[i].T.ravel()  # stage-major: k * nnz + entry
+            cl = col_map[j].T.ravel()
+            s = offset + np.arange(nnz * stages)
+            rows.append(r), cols.append(cl), src.append(s)
+            if transpose:
+                rows.append(cl), cols.append(r), src.append(s)
+            offset += nnz * stages
+
+        self.nz, self.nr, self.nh, self.nzN, self.nhf = z.numel(), nu + nh, nh, zN.numel(), nhf
+        self.H_ij, self.J_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, J))
+        self.HN_ij, self.JN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (HN, JN))
+        self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
+        add_block(H.sparsity(), self.var_idx, self.var_idx, False)
+        add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
+        add_block(HN.sparsity(), self.varN_idx[:, None], self.varN_idx[:, None], False)
+        add_block(JN.sparsity(), nw + self.conN_idx[:, None], self.varN_idx[:, None], True)
+        # Constant unit entries: gap_k w.r.t. x_{k+1}, x_0 - s, u_0 - a.
+        unit_rows = [nw + prob.idx_gap.ravel(), nw + np.asarray(prob.idx_s), nw + np.asarray(prob.idx_a, int)]
+        unit_cols = [prob.idx_x[1:].ravel(), prob.idx_x[0], prob.idx_u[0][:len(prob.idx_a)]]
+        unit_r, unit_c = np.concatenate(unit_rows), np.concatenate(unit_cols)
+        rows += [unit_r, unit_c]
+        cols += [unit_c, unit_r]
+        src += [np.full(unit_r.size, -1)] * 2
+        entry_rows, entry_cols, entry_src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
+        self.entry_rows, self.entry_cols = entry_rows, entry_cols
+        self.entry_src = np.where(entry_src < 0, offset, entry_src)  # value vector ends with a 1
+        diag = np.arange(self.n)
+        keys = np.concatenate([entry_cols * self.n + entry_rows, diag * self.n + diag])
+        unique, self.slot = np.unique(keys, return_inverse=True)
+        self.indices = (unique % self.n).astype(np.int32)
+        self.indptr = np.searchsorted(unique // self.n, np.arange(self.n + 1)).astype(np.int32)
+        self.diag_sign = np.concatenate([np.ones(nw), -np.ones(ng)])
+
+    def hessian_function(self, upper: bool) -> ca.Function:
+        """Hessian of the Lagrangian lam_f·f + lam_gᵀg w.r.t. w from the (compiled) stage blocks,
+        as nlpsol's `hess_lag` option wants it: (x, p, lam_f, lam_g) -> H (upper triangle if
+        `upper`, as IPOPT takes it; else the full symmetric matrix)."""
+        nz, N, nw = self.nz, self.var_idx.shape[1], self.nw
+        x, p = ca.MX.sym("x", nw), ca.MX.sym("p", self._n_P)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n - nw)
+        th, pp = p[self.theta_in_P.start:self.theta_in_P.stop], p[self.p_in_P.start:]
+        Z = ca.reshape(x[self.var_idx.ravel(order="F").tolist()], nz, N)
+        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], self.con_idx.shape[0], N)
+        Hv, _ = self.stage_map(Z, LAM, th, pp, lam_f * ca.DM(self.discount))
+        HNv, _ = self.terminal(x[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()], th, pp,
+                               lam_f * self.discountN)
+        values = ca.vertcat(ca.vec(Hv), HNv)
+        hi, hj = self.H_ij
+        rows = np.concatenate([self.var_idx[hi].T.ravel(), self.varN_idx[self.HN_ij[0]]])
+        cols = np.concatenate([self.var_idx[hj].T.ravel(), self.varN_idx[self.HN_ij[1]]])
+        keep = np.flatnonzero(rows <= cols) if upper else np.arange(rows.size)
+        order = keep[np.lexsort((rows[keep], cols[keep]))]  # column-major (CCS) order
+        sparsity = ca.Sparsity.triplet(nw, nw, rows[order].tolist(), cols[order].tolist())
+        H = ca.MX(sparsity, values[order.tolist()])
+        return ca.Function("stagewise_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"])
+
+    def _riccati_steps(self) -> tuple[ca.Function, ca.Function, ca.Function]:
+        """(backward step, terminal step, θ-adjoint) of the Riccati recursion as SX Functions.
+
+        The backward step evaluates the masked stage blocks and eliminates the stage: inputs
+        (z_k, λ_k, θ, p, c_k, mask_z, mask_c, P_{k+1}), outputs (P_k, G_k⁻¹F_k, G_k⁻¹, F_k, [A_k B_k]).
+        Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers of h_k) and the
+        dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ], [D, E]]
+        (E: -1 on dropped rows), F_k = [H_ρx + BᵀP_{k+1}A; C] and P_k = H_xx + AᵀP_{k+1}A - F_kᵀG_k⁻¹F_k
+        (the Schur complement). ca.solve factorizes G_k symbolically (QR): a singular G_k
+        gives non-finite numbers, which the caller detects.
+        """
+        s = self._sym
+        nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
+        mz, mc = ca.SX.sym("mask_z", nz), ca.SX.sym("mask_c", nx + nh)
+        P_next = ca.SX.sym("P_next", nx, nx)
+        Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
+        Jm = ca.densify(s["J"]) * (mc @ mz.T)
+        AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
+        Hh = Hm + AB.T @ P_next @ AB
+        G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
+        F = ca.vertcat(Hh[nx:, :nx], C)
+        GF, Ginv = ca.solve(G, F), ca.solve(G, ca.SX.eye(nr + nh))
+        P = Hh[:nx, :nx] - F.T @ GF
+        backward = ca.Function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
+                               [0.5 * (P + P.T), GF, Ginv, F, AB])
+        mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
+        HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
+        JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
+        GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
+        FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
+        GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
+        PN = HNm[:nx, :nx] - FN.T @ GFN
+        terminal = ca.Function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
+                               [0.5 * (PN + PN.T), GFN])
+        dz, dlam = ca.SX.sym("dz", nz), ca.SX.sym("dlam", nx + nh)
+        dzN, dlamN = ca.SX.sym("dz_N", self.nzN), ca.SX.sym("dlam_N", self.nhf)
+        grad = ca.gradient(ca.dot(dz, ca.gradient(s["lag"], s["z"])) + ca.dot(dlam, s["cons"]), s["th"])
+        gradN = ca.gradient(ca.dot(dzN, ca.gradient(s["lagN"], s["zN"])) + ca.dot(dlamN, s["consN"]), s["th"])
+        adjoint = ca.Function("riccati_adjoint", [s["z"], s["lam"], s["th"], s["pp"], s["c"], dz, dlam], [grad])
+        adjointN = ca.Function("riccati_adjoint_N", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], dzN, dlamN],
+                               [gradN])
+        if self._jit:
+            backward, terminal, adjoint, adjointN = (
+                _stage_function(f.name(), f.sx_in(), f.call(f.sx_in()), True)
+                for f in (backward, terminal, adjoint, adjointN))
+        return backward, terminal, adjoint, adjointN
+
+    def compiled_sensitivity(self, m: int) -> ca.Function:
+        """One Function for Vᵀ∂u0/∂θ-type products (V-problems): (w, lam_g, P, mask, V (nu × m))
+        -> (n_theta × m) = -Rᵀ K⁻¹ E V, the Riccati recursion and the θ-adjoint included."""
+        if m in self._pipelines:
+            return self._pipelines[m]
+        if "steps" not in self._pipelines:
+            self._pipelines["steps"] = self._riccati_steps()
+        backward, terminal, adjoint, adjointN = self._pipelines["steps"]
+        nx, nr, nh, nz, N, nw = self.idx_x.shape[1], self.nr, self.nh, self.nz, self.var_idx.shape[1], self.nw
+        n_rho, nu = nr + nh, self.idx_u0.size
+        w, lam_g, P = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P)
+        mask, V = ca.MX.sym("mask", self.n), ca.MX.sym("V", nu, m)
+        th, pp = P[self.theta_in_P.start:self.theta_in_P.stop], P[self.p_in_P.start:]
+        var_f, con_f = self.var_idx.ravel(order="F").tolist(), (self.nw + self.con_idx).ravel(order="F").tolist()
+        Z = ca.reshape(w[var_f], nz, N)
+        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], nx + nh, N)
+        MZ, MC = ca.reshape(mask[var_f], nz, N), ca.reshape(mask[con_f], nx + nh, N)
+        zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
+        mzN, mcN = mask[self.varN_idx.tolist()], mask[(self.nw + self.conN_idx).tolist()]
+        disc = ca.DM(self.discount)
+        PN, GFN = terminal(zN, lamN, th, pp, self.discountN, mzN, mcN)
+        # Backward recursion, unrolled (CasADi's mapaccum costs tens of µs per step here).
+        P_next, steps = PN, [None] * N
+        for k in range(N - 1, -1, -1):
+            steps[k] = backward(Z[:, k], LAM[:, k], th, pp, disc[0, k], MZ[:, k], MC[:, k], P_next)
+            P_next = steps[k][0]
+        x, P_k, GF_k, Ginv_k = ca.SX.sym("x", nx, m), ca.SX.sym("P", nx, nx), ca.SX.sym("GF", n_rho, nx), \
+            ca.SX.sym("Ginv", n_rho, n_rho)
+        F_k, AB_k, b_k = ca.SX.sym("F", n_rho, nx), ca.SX.sym("AB", nx, nz), ca.SX.sym("b", n_rho, m)
+        rho = Ginv_k @ b_k - GF_k @ x
+        first = ca.Function("riccati_first", [F_k, Ginv_k, b_k], [Ginv_k @ b_k, -F_k.T @ (Ginv_k @ b_k)])
+        step = ca.Function("riccati_forward", [x, P_k, GF_k], [-P_k @ x, -GF_k @ x])
+        b0 = ca.vertcat(V * (mask[self.idx_u0.tolist()] @ ca.DM.ones(1, m)), ca.MX(n_rho - nu, m))
+        rho0, lam0 = first(steps[0][3], steps[0][2], b0)  # x_0 = 0: the initial state is fixed
+        X, LAMs, RHO = [ca.MX(nx, m)], [lam0], [rho0]
+        for k in range(1, N):
+            X.append(steps[k - 1][4] @ ca.vertcat(X[-1], RHO[-1][:nr, :]))
+            lam_k, rho_k = step(X[-1], steps[k][0], steps[k][1])
+            LAMs.append(lam_k), RHO.append(rho_k)
+        xN = steps[N - 1][4] @ ca.vertcat(X[-1], RHO[-1][:nr, :])
+        X, RHO = ca.horzcat(*X), ca.horzcat(*RHO)
+        LAM_next = ca.horzcat(*LAMs[1:], -PN @ xN)  # multiplier of gap_k is λ_{k+1}
+        rhoN = -GFN @ xN
+        rep = [k for k in range(N) for _ in range(m)]
+        adj = adjoint.map(N * m)(
+            Z[:, rep], LAM[:, rep], th, pp, disc[:, rep], ca.vertcat(X, RHO[:nr, :]),
+            ca.vertcat(LAM_next, RHO[nr:, :]))
+        grad = ca.horzcat(*[ca.sum2(adj[:, [k * m + j for k in range(N)]]) for j in range(m)])
+        gradN = ca.horzcat(*[adjointN(zN, lamN, th, pp, self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
+                                      rhoN[self.nzN - nx:, j]) for j in range(m)])
+        fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [-(grad + gradN)])
+        self._pipelines[m] = fn
+        return fn
+
+    def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return P[self.theta_in_P], P[self.p_in_P]
+
+    def blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
+        th, pp = self._split_P(P)
+        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount)
+        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN)
+        return np.asarray(Hv), np.asarray(Jv), np.asarray(HNv).ravel(), np.asarray(JNv).ravel()
+
+    def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
+        """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
+        Hv, Jv, HNv, JNv = blocks
+        values = np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
+        entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
+        data = np.bincount(self.slot, weights=np.concatenate([entries, self.diag_sign * (1.0 - mask)]),
+                           minlength=self.indices.size)
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """yᵀ ∂(KKT residual)/∂θ = y_wᵀ ∂²L/∂w∂θ + y_λᵀ ∂g/∂θ for one y (n,), (n_theta,)."""
+        th, pp = self._split_P(P)
+        y_w, y_l = y[:self.nw], y[self.nw:]
+        out = self.stage_adj_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount,
+                                 y_w[self.var_idx], y_l[self.con_idx])
+        outN = self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN,
+                                 y_w[self.varN_idx], y_l[self.conN_idx])
+        return np.asarray(out).ravel() + np.asarray(outN).ravel()
 
 
 class MPC:
@@ -342,14 +674,19 @@ class MPC:
     Args:
         ocp: the problem.
         theta0: initial θ, name -> array (every name of ocp.theta).
-        solver: "ipopt" (default) or "fatrop" (structure-exploiting interior point; falls
-            back to IPOPT on failure when `fallback` is True).
+        solver: "ipopt" (default), "fatrop" (structure-exploiting interior point) or
+            "sqp_hpipm" (exact-Hessian SQP whose QPs HPIPM solves by a Riccati recursion); the
+            last two fall back to IPOPT on failure when `fallback` is True.
         p0: default values of the non-learnable parameters, name -> array.
         tol: NLP tolerance; max_iter: iteration limit; fallback: retry a failed structured
             solve with IPOPT; solver_options: extra options passed to casadi.nlpsol (plugin
             options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
+        jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints) to C
+            and use them for the sensitivities and as the Hessian of the Lagrangian of the
+            "ipopt" and "sqp_hpipm" solvers (needs a C compiler, compiles for seconds on first
+            use; without a compiler they run in CasADi's virtual machine, with a warning).
     """
 
     def __init__(
@@ -363,11 +700,16 @@ class MPC:
         fallback: bool = True,
         solver_options: Mapping[str, Any] | None = None,
         active_set_tol: float = 1e-12,
+        jit: bool = False,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
+        if solver == "sqp_hpipm" and ocp.nhf > 0:  # CasADi's HPIPM interface rejects terminal-stage slacks
+            raise ValueError("solver 'sqp_hpipm' does not support terminal constraints (h_terminal); "
+                             "use 'ipopt' or 'fatrop'")
         self.ocp, self.solver, self.fallback = ocp, solver, fallback
         self.tol, self.max_iter, self.active_set_tol = float(tol), int(max_iter), float(active_set_tol)
+        self.jit = bool(jit)
         self.solver_options = dict(solver_options or {})
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
@@ -480,6 +822,15 @@ class MPC:
                                  "ipopt.warm_start_slack_bound_push": 1e-9,
                                  "ipopt.warm_start_slack_bound_frac": 1e-9,
                                  "ipopt.warm_start_mult_bound_push": 1e-9})
+            elif solver == "sqp_hpipm":  # exact-Hessian SQP, structured QPs (Riccati) by HPIPM
+                s, qp_tol = prob.stage_structure, min(HPIPM_TOL, self.tol)
+                opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": self.tol, "tol_du": self.tol,
+                             "print_header": False, "print_iteration": False, "print_status": False,
+                             "qpsol_options": {"N": s["N"], "nx": s["nx"], "nu": s["nu"], "ng": s["ng"],
+                                               "error_on_fail": False,
+                                               "hpipm": {"mode": HPIPM_MODE, "iter_max": 100, "res_g_max": qp_tol,
+                                                         "res_b_max": qp_tol, "res_d_max": qp_tol,
+                                                         "res_m_max": qp_tol}}})
             else:  # fatrop
                 opts.update({"structure_detection": "manual", **prob.stage_structure,
                              "equality": [bool(e) for e in prob.is_equality],
@@ -487,7 +838,13 @@ class MPC:
                 if warm:
                     opts.update({"fatrop.mu_init": WARM_MU_INIT, "fatrop.bound_push": 1e-9, "fatrop.bound_frac": 1e-9})
             opts.update({k: v for k, v in self.solver_options.items() if k.split(".")[0] in (solver, "print_time")})
-            self._solvers[key] = ca.nlpsol(f"mpc_{kind}_{solver}_{'warm' if warm else 'cold'}", solver, nlp, opts)
+            if self.jit and solver in ("ipopt", "sqp_hpipm"):  # compiled stage-wise Hessian of the Lagrangian
+                opts["hess_lag"] = prob.stage_kkt(True).hessian_function(upper=solver == "ipopt")
+            plugin = "sqpmethod" if solver == "sqp_hpipm" else solver
+            if solver == "sqp_hpipm":  # plugin options given as "sqpmethod.<name>"
+                opts.update({k.split(".", 1)[1]: v for k, v in self.solver_options.items()
+                             if k.startswith("sqpmethod.")})
+            self._solvers[key] = ca.nlpsol(f"mpc_{kind}_{solver}_{'warm' if warm else 'cold'}", plugin, nlp, opts)
         return self._solvers[key]
 
     # ---- solving -----------------------------------------------------------------------
@@ -708,68 +1065,118 @@ class MPC:
         prob = self._problems[sol.kind]
         return np.asarray(prob.lagrangian_gradient(sol.w, sol.lam_g, sol.P)).ravel()
 
-    def kkt_system(self, sol: Solution) -> _KKT:
-        """The reduced KKT system at `sol`, factorized once and cached on the solution.
+    def _active_set(self, sol: Solution) -> _KKT:
+        """The active set of `sol` and its cleaned multipliers, cached on the solution.
 
-        Active set: a bound of u or σ, or an inequality h - σ ≤ 0, is active when its
-        multiplier exceeds max(distance to the bound, active_set_tol); all other multipliers
-        are set to zero ("cleaned") before the Hessian is built. Variables at active bounds
-        are removed (their sensitivity is zero); equalities and active inequalities are kept:
-
-            K = [[H_FF, J_EFᵀ], [J_EF, 0]],   R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ],
-            d(w_F, λ_E)/dθ = -K⁻¹ R.
-
-        K is sparse and symmetric; it is factorized with SuperLU (COLAMD ordering).
+        A bound of u or σ, or an inequality h - σ ≤ 0, is active when its multiplier exceeds
+        max(distance to the bound, active_set_tol); all other multipliers are set to zero.
         """
         if sol._kkt is not None:
             return sol._kkt
         prob = self._problems[sol.kind]
         w, lam_g, lam_x = sol.w, sol.lam_g, sol.lam_x
-        g_val = np.asarray(prob.constraints(w, sol.P)[0]).ravel()
         tol = self.active_set_tol
         ineq = ~prob.is_equality
-        active_upper_g = ineq & (lam_g > np.maximum(prob.ubg - g_val, tol))
-        active_lower_g = ineq & (-lam_g > np.maximum(g_val - prob.lbg, tol))
-        keep_rows = prob.is_equality | active_upper_g | active_lower_g
+        keep_rows = prob.is_equality.copy()
+        if np.any(ineq):
+            g_val = np.asarray(prob.constraints(w, sol.P)[0]).ravel()
+            keep_rows |= ineq & (lam_g > np.maximum(prob.ubg - g_val, tol))
+            keep_rows |= ineq & (-lam_g > np.maximum(g_val - prob.lbg, tol))
         lam_g_clean = np.where(keep_rows, lam_g, 0.0)
         at_lower = -lam_x > np.maximum(w - prob.lbw, tol)
         at_upper = lam_x > np.maximum(prob.ubw - w, tol)
-        free = ~(at_lower | at_upper)
-
-        H, J, H_theta, J_theta = (_to_scipy(m) for m in prob.kkt_blocks(w, lam_g_clean, sol.P))
-        free_idx, row_idx = np.flatnonzero(free), np.flatnonzero(keep_rows)
-        H_FF = H[free_idx][:, free_idx]
-        J_EF = J[row_idx][:, free_idx]
-        K = sp.bmat([[H_FF, J_EF.T], [J_EF, None]], format="csc")
-        R = sp.vstack([H_theta[free_idx], J_theta[row_idx]], format="csc")
-        position = np.full(prob.nw, -1)
-        position[free_idx] = np.arange(free_idx.size)
-        u0_rows = position[prob.idx_u[0]]
-        if sol.kind == "Q":
-            u0_rows = np.full(self.nu, -1)  # u0 = a does not move with θ
-        try:
-            lu = spla.splu(K, permc_spec="COLAMD")
-        except RuntimeError:  # singular reduced KKT matrix (e.g. LICQ fails)
-            lu = None
-        sol._kkt = _KKT(matrix=K, rhs_theta=R, u0_rows=u0_rows, lu=lu)
+        sol._kkt = _KKT(free=~(at_lower | at_upper), keep_rows=keep_rows, lam_g_clean=lam_g_clean)
         return sol._kkt
 
+    def kkt_system(self, sol: Solution) -> _KKT:
+        """The reduced KKT system at `sol` (cached on the solution); `.lu` factorizes it.
+
+        Active set as in `_active_set`. Variables at active bounds are removed (their
+        sensitivity is zero); equalities and active inequalities are kept:
+
+            K = [[H_FF, J_EFᵀ], [J_EF, 0]],   R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ],
+            d(w_F, λ_E)/dθ = -K⁻¹ R.
+
+        K is sparse and symmetric. This is the textbook form, built from whole-NLP
+        derivatives (benchmarks compare against it); policy_jacobian and policy_vjp use the
+        equivalent stage-wise assembly of _StageKKT instead.
+        """
+        kkt = self._active_set(sol)
+        if kkt.matrix is not None:
+            return kkt
+        prob = self._problems[sol.kind]
+        H, J, H_theta, J_theta = (_to_scipy(m) for m in prob.kkt_blocks(sol.w, kkt.lam_g_clean, sol.P))
+        free_idx, row_idx = np.flatnonzero(kkt.free), np.flatnonzero(kkt.keep_rows)
+        H_FF = H[free_idx][:, free_idx]
+        J_EF = J[row_idx][:, free_idx]
+        kkt.matrix = sp.bmat([[H_FF, J_EF.T], [J_EF, None]], format="csc")
+        kkt.rhs_theta = sp.vstack([H_theta[free_idx], J_theta[row_idx]], format="csc")
+        position = np.full(prob.nw, -1)
+        position[free_idx] = np.arange(free_idx.size)
+        kkt.u0_rows = position[prob.idx_u[0]] if sol.kind == "V" else np.full(self.nu, -1)  # Q: u0 = a is fixed
+        return kkt
+
+    def _full_factorization(self, sol: Solution) -> _KKT:
+        """Factorize the full masked KKT matrix of `sol` (stage-wise assembly) once."""
+        kkt = self._active_set(sol)
+        if not kkt.full_factorized:
+            stages = self._problems[sol.kind].stage_kkt(self.jit)
+            mask = np.concatenate([kkt.free, kkt.keep_rows]).astype(float)
+            K = stages.matrix(self._stage_blocks(sol), mask)
+            try:
+                kkt.full_lu = spla.splu(K, permc_spec="COLAMD")
+            except RuntimeError:  # singular KKT matrix (e.g. LICQ fails)
+                kkt.full_lu = None
+            kkt.full_factorized = True
+        return kkt
+
+    def _stage_blocks(self, sol: Solution) -> tuple[np.ndarray, ...]:
+        kkt = self._active_set(sol)
+        if kkt.stage_blocks is None:
+            stages = self._problems[sol.kind].stage_kkt(self.jit)
+            kkt.stage_blocks = stages.blocks(sol.w, kkt.lam_g_clean, sol.P)
+        return kkt.stage_blocks
+
     def _u0_adjoint(self, sol: Solution, v: np.ndarray) -> np.ndarray | None:
-        """λ = K⁻¹ E v with E selecting the free u0 rows; None if there is nothing to solve."""
-        kkt = self.kkt_system(sol)
-        rows = kkt.u0_rows
-        if kkt.lu is None or not np.any(rows >= 0):
+        """y = K⁻¹ E v (full masked system) with E selecting the free u0 components, by one
+        sparse LU of the full matrix (cached on the solution); None if there is nothing to
+        solve (Q-solution, every u0 component at a bound, singular K)."""
+        if sol.kind == "Q":  # u0 = a does not move with θ
             return None
-        rhs = np.zeros((kkt.matrix.shape[0],) + v.shape[1:])
-        sel = rows >= 0
+        kkt = self._active_set(sol)
+        rows = self._problems[sol.kind].idx_u[0]
+        sel = kkt.free[rows]
+        if not np.any(sel):
+            return None
+        kkt = self._full_factorization(sol)
+        if kkt.full_lu is None:
+            return None
+        rhs = np.zeros((kkt.full_lu.shape[0],) + v.shape[1:])
         rhs[rows[sel]] = v[sel]
-        return kkt.lu.solve(rhs)
+        return kkt.full_lu.solve(rhs)
+
+    def _theta_adjoint(self, sol: Solution, y: np.ndarray) -> np.ndarray:
+        stages = self._problems[sol.kind].stage_kkt(self.jit)
+        return stages.theta_adjoint(sol.w, sol._kkt.lam_g_clean, sol.P, y)
+
+    def _riccati_sensitivity(self, sol: Solution, V: np.ndarray) -> np.ndarray | None:
+        """(n_theta, m) = (Vᵀ ∂π/∂θ)ᵀ by the stage-wise Riccati pipeline (V-problems; compiled
+        to C when self.jit), or None when it does not apply or meets a singular stage block
+        (then the sparse LU path runs)."""
+        if sol.kind == "Q" or not np.any(self._active_set(sol).free[self._problems["V"].idx_u[0]]):
+            return None
+        kkt = self._active_set(sol)
+        mask = np.concatenate([kkt.free, kkt.keep_rows]).astype(float)
+        fn = self._problems[sol.kind].stage_kkt(self.jit).compiled_sensitivity(V.shape[1])
+        out = np.asarray(fn(sol.w, kkt.lam_g_clean, sol.P, mask, V))
+        return out if np.all(np.isfinite(out)) else None
 
     def policy_jacobian(self, sol: Solution) -> np.ndarray:
         """∂π/∂θ = ∂u0*/∂θ, (nu, n_theta), by the implicit function theorem.
 
-        One factorization of the reduced KKT matrix, nu adjoint solves (K is symmetric).
-        An input component at an active bound has a zero row. At weakly active constraints
+        One factorization of the KKT matrix, nu adjoint solves (K is symmetric), then one
+        Jacobian-times-vector product of the KKT residual w.r.t. θ per input. An input
+        component at an active bound has a zero row. At weakly active constraints
         (multiplier and distance both ~0) the solution map has a kink; the returned matrix is
         the derivative for the active set chosen by the rule in `kkt_system` (a one-sided
         derivative). A failed solve, a Q-solution (u0 = a is fixed) or a singular KKT
@@ -777,10 +1184,13 @@ class MPC:
         """
         if not sol.success:
             return np.zeros((self.nu, self.n_theta))
+        riccati = self._riccati_sensitivity(sol, np.eye(self.nu))
+        if riccati is not None:
+            return riccati.T
         adjoint = self._u0_adjoint(sol, np.eye(self.nu))
         if adjoint is None:
             return np.zeros((self.nu, self.n_theta))
-        return -np.asarray(self.kkt_system(sol).rhs_theta.T @ adjoint).T
+        return -np.stack([self._theta_adjoint(sol, adjoint[:, i]) for i in range(self.nu)])
 
     def policy_vjp(self, sol: Solution, v: Any) -> np.ndarray:
         """vᵀ ∂π/∂θ, (n_theta,), with one adjoint solve and no Jacobian. v: (nu,).
@@ -790,10 +1200,13 @@ class MPC:
         v = self._parse_vector(v, self.nu, "v")
         if not sol.success:
             return np.zeros(self.n_theta)
+        riccati = self._riccati_sensitivity(sol, v.reshape(-1, 1))
+        if riccati is not None:
+            return riccati.ravel()
         adjoint = self._u0_adjoint(sol, v)
         if adjoint is None:
             return np.zeros(self.n_theta)
-        return -np.asarray(self.kkt_system(sol).rhs_theta.T @ adjoint).ravel()
+        return -self._theta_adjoint(sol, adjoint)
 
 
 def _to_scipy(m: ca.DM) -> sp.csc_matrix:

@@ -1,0 +1,54 @@
+"""The benchmark scripts run on their smallest size, write their CSVs, and their methods agree."""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import csv
+import shutil
+
+import numpy as np
+
+from benchmarks import sensitivity_timings, solve_timings
+
+HAVE_COMPILER = shutil.which("gcc") is not None or shutil.which("cc") is not None
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        return reader.fieldnames, list(reader)
+
+
+def test_sensitivity_timings_smallest(tmp_path):
+    out = tmp_path / "sens.csv"
+    args = sensitivity_timings.Args(n_masses=(3,), N=10, n_sweep=3, fd_points=1, numpy_points=1, repeats=1,
+                                    jit=HAVE_COMPILER, out=str(out))
+    rows, diffs = sensitivity_timings.main(args)
+    header, table = read_csv(out)
+    assert header == ["n", "finitedifferences", "numpy", "splinalg", "mpc_core", "mpc_core_vjp", "solve"]
+    assert len(table) == 1 and table[0]["n"] == "3"
+    assert all(float(table[0][c]) > 0 for c in header[1:])
+    assert out.with_suffix(".png").stat().st_size > 0
+    d = diffs[0]
+    assert d["numpy"] < 1e-9 and d["mpc_core"] < 1e-7 and d["mpc_core_vjp"] < 1e-7, d
+    assert d["finitedifferences"] < 1e-2, d  # forward differences: O(step) and solver-tolerance errors
+    assert np.isfinite(rows[0]["mpc_core"])
+
+
+def test_solve_timings_smallest(tmp_path):
+    out = tmp_path / "solve.csv"
+    args = solve_timings.Args(n_masses=(3,), N=10, steps=3, jit=False, out=str(out))
+    rows = solve_timings.main(args)
+    header, table = read_csv(out)
+    assert header == list(solve_timings.COLUMNS)
+    expected = {(env, solver, start) for env in ("chain_mass", "linear_system")
+                for solver in args.solvers for start in solve_timings.STARTS}
+    assert {(r["env"], r["solver"], r["start"]) for r in table} == expected
+    for r in rows:
+        assert r["median_ms"] > 0 and r["speedup_vs_ipopt_cold"] > 0
+        if r["failures"] == 0:  # every solver finds IPOPT's solution (to IPOPT's accuracy: on linear_system
+            # IPOPT's own warm and cold solves differ by ~1e-6, its relaxed bounds and tol 1e-8)
+            assert r["max_u0_diff"] < (1e-6 if r["env"] == "chain_mass" else 1e-4), r
+    assert all(r["failures"] == 0 for r in rows if r["solver"] == "ipopt")
