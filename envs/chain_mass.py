@@ -442,7 +442,7 @@ def _normalize_learn(learn: Iterable[str]) -> set[str]:
 
 def make_mpc(
     N: int = 20,
-    solver: str = "ipopt",
+    solver: str | None = None,
     learn: Sequence[str] = ("Q", "R"),
     n_mass: int = N_MASS_DEFAULT,
     dense_cost: bool = False,
@@ -464,6 +464,10 @@ def make_mpc(
     0.5 (x - x_ref)ᵀ Q (x - x_ref) + 0.5 uᵀ R u, terminal cost terminal_scale * 0.5
     (x - x_ref)ᵀ Q (x - x_ref), |u_i| ≤ U_MAX_M_PER_S, and, if z_min is given, the relaxed
     floor h = z_min - z_j ≤ 0 for every free ball (slack penalty h_weight).
+
+    solver: None picks the fastest robust option, "sqp_hpipm" (exact-Hessian SQP with HPIPM,
+    IPOPT as fallback on failure), or "ipopt" when a floor z_min is set (sqp_hpipm takes no
+    terminal constraints). Any name of mpc_core.SOLVERS may be given.
 
     θ (learnable, mpc.theta_names) is the subset of these selected by `learn`:
         dense_cost=False: "q_diag" (nx,), "r_diag" (3,)   (learn "Q" / "R")
@@ -555,6 +559,8 @@ def make_mpc(
         p=p,
         **constraints,
     )
+    if solver is None:
+        solver = "ipopt" if z_min is not None else "sqp_hpipm"
     return MPC(ocp, theta0=theta0, solver=solver, p0=p0, **mpc_options)
 
 
