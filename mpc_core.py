@@ -490,8 +490,7 @@ class _StageKKT:
             offset += nnz * stages
 
         self.nz, self.nr, self.nh, self.nzN, self.nhf = z.numel(), nu + nh, nh, zN.numel(), nhf
-        self.H_ij, self.J_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, J))
-        self.HN_ij, self.JN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (HN, JN))
+        self.H_ij, self.HN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, HN))
         self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
         add_block(H.sparsity(), self.var_idx, self.var_idx, False)
         add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
