@@ -1,0 +1,565 @@
+"""TD3 (Fujimoto et al. 2018) with a parametric MPC as the actor and MLP critics.
+
+CleanRL's td3_continuous_action.py, with the actor π_θ(s) = u0*(s; θ) of an MPC
+(mpc_core.MPCLayer): θ is the actor's parameter and the actor loss −Q1(s, π_θ(s)) is
+backpropagated through the MPC by its policy sensitivity (one adjoint solve per sample).
+The target actor is the same MPC at the Polyak average θ' of θ. `--actor mlp` runs the same
+algorithm with CleanRL's MLP actor as a baseline.
+
+    python mpc_td3.py --env chain_mass
+    python mpc_td3.py --env linear_system --actor mlp
+    python mpc_td3.py --eval-model runs/<run>/mpc_td3.cleanrl_model
+
+Results table (3 seeds, same budget; the untrained MPC is the evaluation at step 0, or
+`--total-timesteps 0`; every run evaluates on the same episodes, env seeds eval_seed + i):
+
+    for env in chain_mass linear_system; do for seed in 1 2 3; do
+        python mpc_td3.py --env $env --seed $seed
+        python mpc_ddpg.py --env $env --seed $seed
+        python mpc_td3.py --env $env --seed $seed --actor mlp
+    done; done
+"""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import random
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tqdm
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+import envs
+from mpc_core import MPCLayer
+
+# θ groups that must stay positive (cost weights, stiffness, rest length, damping, mass)
+POSITIVE_THETA = ("q_diag", "r_diag", "k", "l", "d", "m")
+# learnable θ groups per env when --learn is not given
+DEFAULT_LEARN = {"chain_mass": ("k", "d"), "linear_system": ("V0", "b", "f", "A", "B")}
+# θ learning rates per env: relative steps of 0.1 % on chain_mass's exp-parameterized springs;
+# linear_system's θ (signed, unscaled, on an open-loop unstable plant) needs smaller steps
+THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
+LOG_EVERY = 100  # env steps between TensorBoard scalars
+INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    save_model: bool = False
+    """whether to save θ (by name) and the network weights into `runs/{run_name}`"""
+    eval_model: str | None = None
+    """path of a saved model: evaluate it (deterministic episodes) instead of training"""
+
+    # Environment and MPC
+    env: Literal["chain_mass", "linear_system"] = "chain_mass"
+    """the task (envs/)"""
+    n_mass: int = 3
+    """chain_mass: number of balls (fixed and end ball included)"""
+    horizon: int = 10
+    """MPC horizon N"""
+    learn: tuple[str, ...] | None = None
+    """learnable θ groups passed to envs.make_mpc (default: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
+    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] = "ipopt"
+    """NLP solver of the MPC"""
+    mpc_tol: float = 1e-6
+    """NLP tolerance of the MPC"""
+    mpc_max_iter: int = 100
+    """NLP iteration limit of the MPC"""
+    workers: int = 1
+    """processes for the batch solves of the actor updates (MPCLayer workers)"""
+    actor: Literal["mpc", "mlp"] = "mpc"
+    """the actor: the MPC (θ learned) or CleanRL's MLP (baseline)"""
+    theta_transform: Literal["exp", "square"] = "exp"
+    """keeps the positive θ entries positive: θ = exp(raw) or θ = raw²"""
+    theta_bounds: tuple[str, ...] = ()
+    """optional box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
+
+    # Algorithm specific arguments
+    total_timesteps: int = 3000
+    """total timesteps of the experiments"""
+    learning_rate: float = 1e-3
+    """the learning rate of the critics' optimizer (and of the MLP actor)"""
+    theta_lr: float | None = None
+    """the learning rate of the MPC actor's raw θ (default: THETA_LR of the env)"""
+    buffer_size: int = int(1e6)
+    """the replay memory buffer size"""
+    gamma: float = 0.9
+    """the discount factor gamma"""
+    tau: float = 0.005
+    """target smoothing coefficient"""
+    batch_size: int = 32
+    """the batch size of sample from the replay memory"""
+    exploration_noise: float = 0.1
+    """the scale of exploration noise (fraction of the action range's half width)"""
+    learning_starts: int = 300
+    """timestep to start learning (before: MPC actor with noise, or random actions for the MLP)"""
+    actor_starts: int = 1500
+    """timestep to start the actor updates: until then the critics learn alone, so that an
+    untrained critic's gradient does not pull the (already good) MPC actor away"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed)"""
+    target_policy_noise: float = 0.2
+    """the scale of the target policy smoothing noise"""
+    noise_clip: float = 0.5
+    """noise clip parameter of the Target Policy Smoothing Regularization"""
+    reward_scale: float = 1.0
+    """rewards are multiplied by this before they are stored (chain_mass costs are ~1e-3 per step)"""
+
+    # Evaluation
+    eval_frequency: int = 1000
+    """deterministic evaluation every this many timesteps (and at the start and the end)"""
+    eval_episodes: int = 5
+    """episodes per evaluation"""
+    eval_seed: int = 10_000
+    """evaluation episodes use env seeds eval_seed, eval_seed + 1, ... (the same for every run)"""
+
+
+def make_env(args: Args):
+    return envs.make_env(args.env, **({"n_mass": args.n_mass} if args.env == "chain_mass" else {}))
+
+
+def make_mpc(args: Args):
+    learn = DEFAULT_LEARN[args.env] if args.learn is None else args.learn
+    kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
+    return envs.make_mpc(args.env, N=args.horizon, solver=args.solver, learn=learn,
+                         tol=args.mpc_tol, max_iter=args.mpc_max_iter, **kwargs)
+
+
+# ALGO LOGIC: initialize agent here:
+class QNetwork(nn.Module):
+    """CleanRL's critic; (s, a) are standardized with statistics fixed at learning_starts."""
+
+    def __init__(self, env):
+        super().__init__()
+        n_inputs = np.prod(env.observation_space.shape) + np.prod(env.action_space.shape)
+        self.fc1 = nn.Linear(n_inputs, 256)
+        self.fc2 = nn.Linear(256, 256)
+        self.fc3 = nn.Linear(256, 1)
+        self.register_buffer("input_mean", torch.zeros(n_inputs))
+        self.register_buffer("input_std", torch.ones(n_inputs))
+
+    def forward(self, x, a):
+        x = (torch.cat([x, a], 1) - self.input_mean) / self.input_std
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        return self.fc3(x)
+
+
+class Actor(nn.Module):
+    """CleanRL's deterministic MLP actor, tanh-scaled to the action bounds."""
+
+    def __init__(self, env):
+        super().__init__()
+        self.fc1 = nn.Linear(np.prod(env.observation_space.shape), 256)
+        self.fc2 = nn.Linear(256, 256)
+        self.fc_mu = nn.Linear(256, np.prod(env.action_space.shape))
+        self.register_buffer("action_scale", torch.tensor((env.action_space.high - env.action_space.low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((env.action_space.high + env.action_space.low) / 2.0, dtype=torch.float32))
+        self.last_success = None
+
+    def forward(self, x, warm_starts=None):
+        x = F.relu(self.fc1(x.float()))
+        x = F.relu(self.fc2(x))
+        x = torch.tanh(self.fc_mu(x))
+        self.last_success = torch.ones(x.shape[0], dtype=torch.bool)
+        return x * self.action_scale + self.action_bias
+
+
+class MPCActor(nn.Module):
+    """π_θ(s) = u0*(s; θ), θ = transform(theta_raw); the optimizer acts on theta_raw.
+
+    Positive groups (POSITIVE_THETA) use θ = exp(raw) or raw², the others θ = raw. Box bounds
+    are kept by projecting raw after each optimizer step. warm_starts: one Solution per row.
+    """
+
+    def __init__(self, layer: MPCLayer, transform: str, bounds: tuple[str, ...]):
+        super().__init__()
+        mpc = layer.mpc
+        self.layer, self.transform, self.names = layer, transform, mpc.theta_names
+        sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
+        group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
+        self.register_buffer("positive", torch.tensor(np.isin(group, POSITIVE_THETA)))
+        lb, ub = np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf)
+        for bound in bounds:
+            name, values = bound.split("=")
+            entries = np.flatnonzero((group == name) | (np.array(self.names) == name))
+            if entries.size == 0:
+                raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {self.names}")
+            lb[entries], ub[entries] = (float(v) for v in values.split(","))
+        theta0 = torch.as_tensor(mpc.theta, dtype=torch.float64)
+        self.register_buffer("raw_lb", self._raw(torch.as_tensor(lb)))
+        self.register_buffer("raw_ub", self._raw(torch.as_tensor(ub)))
+        self.theta_raw = nn.Parameter(torch.clamp(self._raw(theta0), self.raw_lb, self.raw_ub))
+        self.last_success = None
+
+    def _raw(self, theta):
+        if self.transform == "exp":
+            positive_raw = torch.log(theta.clamp(min=0.0))
+        else:
+            positive_raw = torch.sqrt(theta.clamp(min=0.0))
+        return torch.where(self.positive, positive_raw, theta)
+
+    def theta(self):
+        raw = self.theta_raw
+        return torch.where(self.positive, torch.exp(raw) if self.transform == "exp" else raw**2, raw)
+
+    def project(self):
+        with torch.no_grad():
+            self.theta_raw.copy_(torch.clamp(self.theta_raw, self.raw_lb, self.raw_ub))
+
+    def forward(self, obs, warm_starts=None, theta=None):
+        actions = self.layer(obs.double(), theta=self.theta() if theta is None else theta, warm_starts=warm_starts)
+        self.last_success = torch.tensor([sol.success for sol in self.layer.last_solutions])
+        return actions.float()
+
+
+class TargetMPCActor(nn.Module):
+    """The target actor: the same MPC at the Polyak average θ' of the actor's θ."""
+
+    def __init__(self, actor: MPCActor):
+        super().__init__()
+        self.actor = [actor]  # a list, so that the actor's parameters are not registered here
+        self.register_buffer("theta", actor.theta().detach().clone())
+
+    def forward(self, obs, warm_starts=None):
+        return self.actor[0](obs, warm_starts=warm_starts, theta=self.theta)
+
+    @property
+    def last_success(self):
+        return self.actor[0].last_success
+
+    def polyak_update(self, actor: MPCActor, tau: float):
+        self.theta.mul_(1.0 - tau).add_(tau * actor.theta().detach())
+
+
+class ReplayBuffer:
+    """Transitions (s, a, r, s', done) plus the MPC Solutions at s and at s' (θ of that time)."""
+
+    def __init__(self, buffer_size, obs_dim, action_dim):
+        self.obs = np.zeros((buffer_size, obs_dim))
+        self.next_obs = np.zeros((buffer_size, obs_dim))
+        self.actions = np.zeros((buffer_size, action_dim))
+        self.rewards = np.zeros(buffer_size)
+        self.dones = np.zeros(buffer_size)
+        self.sols = [None] * buffer_size
+        self.next_sols = [None] * buffer_size
+        self.buffer_size, self.pos, self.full = buffer_size, 0, False
+
+    def add(self, obs, next_obs, action, reward, done, sol, next_sol):
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
+        self.sols[i], self.next_sols[i] = sol, next_sol
+        self.pos = (self.pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size, rng):
+        idx = rng.integers(0, self.buffer_size if self.full else self.pos, size=batch_size)
+        tensors = (torch.as_tensor(x[idx], dtype=torch.float32) for x in (self.obs, self.actions, self.next_obs, self.rewards, self.dones))
+        return (*tensors, [self.sols[i] for i in idx], [self.next_sols[i] for i in idx])
+
+
+def masked_mean(values, mask):
+    """Mean of values over the samples where mask is True (0 if there is none)."""
+    return (values * mask).sum() / mask.sum().clamp(min=1)
+
+
+def evaluate(actor, env, args: Args):
+    """Deterministic episodes (no noise) on env seeds eval_seed + i: mean return and violation."""
+    mpc = actor.layer.mpc if isinstance(actor, MPCActor) else None
+    returns, violations = [], []
+    for i in range(args.eval_episodes):
+        obs, _ = env.reset(seed=args.eval_seed + i)
+        warm_start, episodic_return, violation, done = None, 0.0, 0.0, False
+        while not done:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs[None]), warm_starts=[warm_start]).double().numpy()[0]
+            if mpc is not None:
+                warm_start = mpc.shift(actor.layer.last_solutions[0])
+            obs, reward, termination, truncation, info = env.step(action)
+            episodic_return += reward
+            violation += info["constraint_violation"]
+            done = termination or truncation
+        returns.append(episodic_return)
+        violations.append(violation)
+    return float(np.mean(returns)), float(np.mean(violations))
+
+
+def theta_by_name(actor):
+    return dict(zip(actor.names, actor.theta().detach().numpy().tolist())) if isinstance(actor, MPCActor) else {}
+
+
+def build_actor(args: Args, env):
+    if args.actor == "mlp":
+        actor = Actor(env)
+        target_actor = Actor(env)
+        target_actor.load_state_dict(actor.state_dict())
+        return actor, target_actor
+    actor = MPCActor(MPCLayer(make_mpc(args), workers=args.workers), args.theta_transform, args.theta_bounds)
+    return actor, TargetMPCActor(actor)
+
+
+def evaluate_saved_model(args: Args):
+    checkpoint = torch.load(args.eval_model, weights_only=False)
+    saved = Args(**{**checkpoint["args"], "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
+    env = make_env(saved)
+    actor, _ = build_actor(saved, env)
+    if isinstance(actor, MPCActor):
+        theta = torch.as_tensor([checkpoint["theta"][name] for name in actor.names], dtype=torch.float64)
+        actor.theta_raw.data.copy_(actor._raw(theta))
+    else:
+        actor.load_state_dict(checkpoint["actor"])
+    eval_return, eval_violation = evaluate(actor, env, saved)
+    print(f"{args.eval_model}: eval return {eval_return:.4f} over {saved.eval_episodes} episodes, constraint violation {eval_violation:.4g}")
+    return {"eval_return": eval_return, "eval_violation": eval_violation, "theta": theta_by_name(actor)}
+
+
+def main(args: Args):
+    if args.eval_model is not None:
+        return evaluate_saved_model(args)
+    if args.theta_lr is None:
+        args.theta_lr = THETA_LR[args.env]
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(args.seed)
+
+    # env setup
+    env, eval_env = make_env(args), make_env(args)
+    env.action_space.seed(args.seed)
+    action_low, action_high = env.action_space.low, env.action_space.high
+    action_scale = torch.as_tensor((action_high - action_low) / 2.0, dtype=torch.float32)
+
+    actor, target_actor = build_actor(args, env)
+    is_mpc = isinstance(actor, MPCActor)
+    mpc = actor.layer.mpc if is_mpc else None
+    qf1 = QNetwork(env)
+    qf2 = QNetwork(env)
+    qf1_target = QNetwork(env)
+    qf2_target = QNetwork(env)
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
+    actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=args.theta_lr if is_mpc else args.learning_rate)
+
+    rb = ReplayBuffer(min(args.buffer_size, max(args.total_timesteps, 1)), env.observation_space.shape[0], env.action_space.shape[0])
+    timers = defaultdict(float)  # seconds per phase, summed over the run
+    solves = failures = 0
+    eval_return, eval_violation = evaluate(actor, eval_env, args)
+    untrained_eval_return, untrained_eval_violation = eval_return, eval_violation
+    writer.add_scalar("eval/episodic_return", eval_return, 0)
+    writer.add_scalar("eval/constraint_violation", eval_violation, 0)
+    start_time = time.time()
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = env.reset(seed=args.seed)
+    warm_start, pending, episodic_return, episodic_length, episode_returns = None, None, 0.0, 0, []
+    actor_loss = torch.zeros(())
+    progress = tqdm.trange(args.total_timesteps, desc=run_name, mininterval=2.0, miniters=1)
+    for global_step in progress:
+        # ALGO LOGIC: put action logic here
+        t0 = time.perf_counter()
+        sol = None
+        if global_step < args.learning_starts and not is_mpc:
+            actions = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                actions = actor(torch.as_tensor(obs[None]), warm_starts=[warm_start])[0]
+                actions += torch.normal(0, action_scale * args.exploration_noise)
+                actions = actions.numpy().clip(action_low, action_high)
+            if is_mpc:
+                sol = actor.layer.last_solutions[0]
+                solves, failures = solves + 1, failures + (not sol.success)
+                if pending is not None:  # obs is the pending transition's s'
+                    rb.add(*pending, sol)
+                    pending = None
+                if global_step % LOG_EVERY == 0:
+                    writer.add_scalar("mpc/solve_time", sol.solve_time, global_step)
+                    writer.add_scalar("mpc/iterations", sol.iterations, global_step)
+        t1 = time.perf_counter()
+        timers["action_solve"] += t1 - t0
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, reward, termination, truncation, info = env.step(actions)
+        timers["env_step"] += time.perf_counter() - t1
+        episodic_return += reward
+        episodic_length += 1
+
+        # TRY NOT TO MODIFY: save data to replay buffer; the Solution at s warm-starts the actor
+        # update on s, the one at s' the target actor. The MPC solves at s' in the next step (so
+        # the transition waits as `pending`), or here if the episode ends.
+        transition = (obs, next_obs, actions, args.reward_scale * reward, float(termination), sol)
+        warm_start = mpc.shift(sol) if sol is not None else None
+        if sol is None:
+            rb.add(*transition, None)
+        elif termination or truncation:
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                actor(torch.as_tensor(next_obs[None]), warm_starts=[warm_start])
+            rb.add(*transition, actor.layer.last_solutions[0])
+            solves, failures = solves + 1, failures + (not actor.layer.last_solutions[0].success)
+            timers["action_solve"] += time.perf_counter() - t0
+        else:
+            pending = transition
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+        if termination or truncation:
+            writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+            writer.add_scalar("charts/episodic_length", episodic_length, global_step)
+            episode_returns.append(episodic_return)
+            progress.set_postfix(ret=f"{episodic_return:.4g}", eval=f"{eval_return:.4g}")
+            obs, _ = env.reset()
+            warm_start, episodic_return, episodic_length = None, 0.0, 0
+
+        # ALGO LOGIC: training.
+        if global_step == args.learning_starts and rb.pos > 0:
+            inputs = np.concatenate([rb.obs[: rb.pos], rb.actions[: rb.pos]], axis=1)
+            for qf in (qf1, qf2, qf1_target, qf2_target):
+                qf.input_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
+                qf.input_std.copy_(torch.as_tensor(inputs.std(axis=0)).clamp(min=INPUT_STD_MIN))
+        if global_step > args.learning_starts:
+            t0 = time.perf_counter()
+            data_obs, data_actions, data_next_obs, data_rewards, data_dones, data_sols, data_next_sols = rb.sample(args.batch_size, rng)
+            with torch.no_grad():
+                clipped_noise = (torch.randn_like(data_actions) * args.target_policy_noise).clamp(
+                    -args.noise_clip, args.noise_clip
+                ) * action_scale
+                if is_mpc and global_step <= args.actor_starts:
+                    # until the actor starts θ' = θ = θ0, so π_θ'(s') is the action already solved at s'
+                    next_actions = torch.as_tensor(np.stack([sol.u0 for sol in data_next_sols]), dtype=torch.float32)
+                    valid_targets = torch.tensor([sol.success for sol in data_next_sols])
+                else:
+                    next_actions = target_actor(data_next_obs, warm_starts=data_next_sols)
+                    valid_targets = target_actor.last_success
+                next_state_actions = (next_actions + clipped_noise).clamp(
+                    torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
+                )
+                qf1_next_target = qf1_target(data_next_obs, next_state_actions)
+                qf2_next_target = qf2_target(data_next_obs, next_state_actions)
+                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+                next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
+            t1 = time.perf_counter()
+            timers["critic_target_solve"] += t1 - t0
+            if is_mpc and global_step > args.actor_starts:
+                solves, failures = solves + args.batch_size, failures + int((~valid_targets).sum())
+
+            # targets whose MPC solve failed are masked out of the critic loss
+            qf1_a_values = qf1(data_obs, data_actions).view(-1)
+            qf2_a_values = qf2(data_obs, data_actions).view(-1)
+            qf1_loss = masked_mean((qf1_a_values - next_q_value) ** 2, valid_targets)
+            qf2_loss = masked_mean((qf2_a_values - next_q_value) ** 2, valid_targets)
+            qf_loss = qf1_loss + qf2_loss
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf_loss.backward()
+            q_optimizer.step()
+            timers["critic_update"] += time.perf_counter() - t1
+
+            if global_step > args.actor_starts and global_step % args.policy_frequency == 0:
+                t0 = time.perf_counter()
+                actor_actions = actor(data_obs, warm_starts=data_sols)
+                valid = actor.last_success
+                t1 = time.perf_counter()
+                # samples whose MPC solve failed are masked out of the actor loss
+                actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
+                actor_optimizer.zero_grad()
+                actor_loss.backward()
+                actor_optimizer.step()
+                if is_mpc:
+                    actor.project()
+                    solves, failures = solves + args.batch_size, failures + int((~valid).sum())
+                t2 = time.perf_counter()
+                timers["actor_solve"] += t1 - t0
+                timers["actor_backward"] += t2 - t1
+                timers["actor_updates"] += 1
+
+                # update the target network
+                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                if is_mpc:
+                    target_actor.polyak_update(actor, args.tau)
+                else:
+                    for param, target_param in zip(actor.parameters(), target_actor.parameters()):
+                        target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+
+            if global_step % LOG_EVERY == 0:
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
+                writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+                if is_mpc:
+                    writer.add_scalar("mpc/failures", failures, global_step)
+                    writer.add_scalar("mpc/failure_rate", failures / max(solves, 1), global_step)
+                    writer.add_scalar("mpc/sensitivity_time", actor.layer.last_sensitivity_time, global_step)
+                    writer.add_scalar("mpc/batch_solve_time", timers["actor_solve"] / max(timers["actor_updates"], 1), global_step)
+                    for name, value in theta_by_name(actor).items():
+                        writer.add_scalar(f"theta/{name}", value, global_step)
+
+        if (global_step + 1) % args.eval_frequency == 0 or global_step + 1 == args.total_timesteps:
+            t0 = time.perf_counter()
+            eval_return, eval_violation = evaluate(actor, eval_env, args)
+            timers["evaluation"] += time.perf_counter() - t0
+            writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
+            writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
+    progress.close()
+
+    wall_time = time.time() - start_time
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        torch.save({"args": asdict(args), "theta": theta_by_name(actor), "actor": actor.state_dict(),
+                    "qf1": qf1.state_dict(), "qf2": qf2.state_dict()}, model_path)
+        print(f"model saved to {model_path}")
+    steps = max(args.total_timesteps, 1)
+    per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
+    for key, value in per_step_ms.items():
+        writer.add_scalar(f"time/{key}_ms_per_step", value, args.total_timesteps)
+    writer.close()
+    if mpc is not None:
+        mpc.close()
+    split = ", ".join(f"{key} {value:.2f}" for key, value in per_step_ms.items())
+    print(
+        f"{run_name}: eval return {eval_return:.4f} (untrained {untrained_eval_return:.4f}), "
+        f"constraint violation {eval_violation:.4g} (untrained {untrained_eval_violation:.4g}), "
+        f"MPC failures {failures}/{solves} ({100 * failures / max(solves, 1):.2f} %), wall time {wall_time:.0f} s; "
+        f"ms per step: {split}"
+    )
+    return {
+        "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
+        "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
+        "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,
+        "ms_per_step": per_step_ms, "theta": theta_by_name(actor),
+        "theta_initial": dict(zip(mpc.theta_names, mpc.theta.tolist())) if mpc is not None else {},
+    }
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

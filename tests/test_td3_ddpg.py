@@ -1,0 +1,141 @@
+"""mpc_td3.py and mpc_ddpg.py: short real training runs (TensorBoard scalars, θ moves, saved
+models evaluate to the same return) and the masking of failed MPC solves in the actor loss."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import dataclasses
+import glob
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import mpc_ddpg
+import mpc_td3
+from mpc_core import MPCLayer
+
+# tiny runs: ~150 steps, one evaluation episode, short horizon
+TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
+            eval_frequency=100, policy_frequency=2)
+MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/sensitivity_time")
+CLEANRL_KEYS = ("charts/episodic_return", "charts/SPS", "losses/qf1_loss", "losses/actor_loss", "eval/episodic_return")
+
+
+def scalars(run_name: str) -> set[str]:
+    (event_file,) = glob.glob(f"runs/{run_name}/events.out.tfevents.*")
+    acc = EventAccumulator(event_file)
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = script.Args(env="linear_system", seed=3, save_model=True, **TINY)
+    result = script.main(args)
+    tags = scalars(result["run_name"])
+    assert set(CLEANRL_KEYS + MPC_KEYS) <= tags
+    names = list(result["theta"])
+    assert {f"theta/{name}" for name in names} <= tags
+    if script is mpc_td3:
+        assert {"losses/qf2_loss", "losses/qf2_values"} <= tags
+    theta, theta0 = np.array(list(result["theta"].values())), np.array([result["theta_initial"][n] for n in names])
+    assert np.all(np.isfinite(theta))
+    assert np.max(np.abs(theta - theta0)) > 1e-4  # the actor updates moved θ
+    assert result["solves"] > 150 and result["failures"] <= result["solves"]
+    assert np.isfinite(result["eval_return"]) and result["eval_return"] < 0.0
+
+    # the saved model evaluates (same deterministic episodes) to the same return
+    (path,) = glob.glob(f"runs/{result['run_name']}/*.cleanrl_model")
+    loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
+    assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
+    assert loaded["theta"] == pytest.approx(result["theta"])
+
+
+def test_mlp_actor_baseline_linear_system(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = mpc_td3.main(mpc_td3.Args(env="linear_system", actor="mlp", seed=2, **TINY))
+    tags = scalars(result["run_name"])
+    assert set(CLEANRL_KEYS) <= tags
+    assert not any(tag.startswith(("mpc/", "theta/")) for tag in tags)
+    assert result["solves"] == 0 and np.isfinite(result["eval_return"])
+
+
+def test_mpc_td3_chain_mass_positive_theta(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = mpc_td3.Args(env="chain_mass", seed=1, learn=("Q", "k", "l"), theta_bounds=("l=0.03,0.04",), **TINY)
+    result = mpc_td3.main(args)
+    tags = scalars(result["run_name"])
+    assert set(CLEANRL_KEYS + MPC_KEYS) <= tags
+    theta = result["theta"]
+    assert {"theta/q_diag_0", "theta/k_1_2", "theta/l_0_0"} <= tags
+    values = np.array(list(theta.values()))
+    assert np.all(values > 0.0)  # exp-parameterized cost weights and model parameters
+    assert all(0.03 - 1e-12 <= theta[n] <= 0.04 + 1e-12 for n in theta if n.startswith("l_"))
+    assert max(abs(theta[n] - result["theta_initial"][n]) for n in theta) > 1e-5
+
+
+def make_actor(transform="exp", **mpc_args):
+    args = mpc_td3.Args(env="linear_system", horizon=5, **mpc_args)
+    env = mpc_td3.make_env(args)
+    layer = MPCLayer(mpc_td3.make_mpc(args))
+    return mpc_td3.MPCActor(layer, transform, ()), mpc_td3.QNetwork(env)
+
+
+def actor_loss_grad(actor, qf1, obs, warm_starts=None):
+    actor.theta_raw.grad = None
+    actions = actor(obs, warm_starts=warm_starts)
+    loss = -mpc_td3.masked_mean(qf1(obs, actions).view(-1), actor.last_success)
+    loss.backward()
+    return actor.theta_raw.grad.clone(), actor.last_success.clone()
+
+
+OBS = torch.tensor([[0.5, 0.5], [0.2, -0.3], [0.9, 0.8]], dtype=torch.float32)
+
+
+def test_failed_sample_is_masked_out_of_the_actor_loss(monkeypatch):
+    torch.manual_seed(0)
+    actor, qf1 = make_actor()
+    mpc = actor.layer.mpc
+    solve_batch = mpc.solve_batch
+
+    def second_fails(S, **kwargs):  # a failed Solution for the second sample
+        sols = solve_batch(S, **kwargs)
+        if len(sols) == 3:
+            sols[1] = dataclasses.replace(sols[1], success=False, status="Maximum_Iterations_Exceeded")
+        return sols
+
+    monkeypatch.setattr(mpc, "solve_batch", second_fails)
+    grad, success = actor_loss_grad(actor, qf1, OBS)
+    assert success.tolist() == [True, False, True]
+    assert torch.all(torch.isfinite(grad)) and grad.abs().max() > 0
+    grad_ok, _ = actor_loss_grad(actor, qf1, OBS[[0, 2]])  # the two good samples alone
+    torch.testing.assert_close(grad, grad_ok, rtol=1e-6, atol=1e-12)
+
+
+def test_real_solver_failures_give_a_finite_zero_gradient():
+    torch.manual_seed(0)
+    actor, qf1 = make_actor(mpc_max_iter=1, mpc_tol=1e-12)  # IPOPT cannot converge in one iteration
+    grad, success = actor_loss_grad(actor, qf1, OBS)
+    assert not success.any()
+    assert torch.all(torch.isfinite(grad)) and torch.all(grad == 0)
+
+
+def test_square_transform_and_bounds_keep_theta_valid():
+    args = mpc_td3.Args(env="chain_mass", horizon=3, learn=("Q", "k"))
+    actor = mpc_td3.MPCActor(MPCLayer(mpc_td3.make_mpc(args)), "square", ("k=0.5,2.0", "q_diag_0=1,20"))
+    torch.testing.assert_close(actor.theta(), torch.as_tensor(actor.layer.mpc.theta))
+    with torch.no_grad():
+        actor.theta_raw.sub_(10.0)  # a huge step: raw² would leave the bounds
+    actor.project()
+    theta = dict(zip(actor.names, actor.theta().detach().numpy()))
+    assert all(0.5 - 1e-12 <= theta[n] <= 2.0 + 1e-12 for n in theta if n.startswith("k_"))  # sqrt(lb)² rounds
+    assert 1.0 - 1e-12 <= theta["q_diag_0"] <= 20.0 + 1e-12
+    assert all(v >= 0.0 for v in theta.values())
+    with pytest.raises(ValueError, match="no θ entry or group"):
+        mpc_td3.MPCActor(actor.layer, "exp", ("nonsense=0,1",))
