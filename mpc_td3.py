@@ -49,6 +49,8 @@ DEFAULT_LEARN = {"chain_mass": ("k", "d"), "linear_system": ("V0", "b", "f", "A"
 # θ learning rates per env: relative steps of 0.1 % on chain_mass's exp-parameterized springs;
 # linear_system's θ (signed, unscaled, on an open-loop unstable plant) needs smaller steps
 THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
+# training budgets per env [env steps]: chain_mass needs about 4500 actor steps
+TOTAL_TIMESTEPS = {"chain_mass": 6000, "linear_system": 3000}
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
 
@@ -73,8 +75,8 @@ class Args:
     """MPC horizon N"""
     learn: tuple[str, ...] | None = None
     """learnable θ groups passed to envs.make_mpc (default: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
-    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] = "ipopt"
-    """NLP solver of the MPC"""
+    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
+    """NLP solver of the MPC (default: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -89,8 +91,8 @@ class Args:
     """optional box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
 
     # Algorithm specific arguments
-    total_timesteps: int = 3000
-    """total timesteps of the experiments"""
+    total_timesteps: int | None = None
+    """total timesteps of the experiments (default: TOTAL_TIMESTEPS of the env)"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
@@ -135,7 +137,9 @@ def make_env(args: Args):
 def make_mpc(args: Args):
     learn = DEFAULT_LEARN[args.env] if args.learn is None else args.learn
     kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
-    return envs.make_mpc(args.env, N=args.horizon, solver=args.solver, learn=learn,
+    if args.solver is not None:
+        kwargs["solver"] = args.solver
+    return envs.make_mpc(args.env, N=args.horizon, learn=learn,
                          tol=args.mpc_tol, max_iter=args.mpc_max_iter, **kwargs)
 
 
@@ -332,6 +336,8 @@ def main(args: Args):
         return evaluate_saved_model(args)
     if args.theta_lr is None:
         args.theta_lr = THETA_LR[args.env]
+    if args.total_timesteps is None:
+        args.total_timesteps = TOTAL_TIMESTEPS[args.env]
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text(
