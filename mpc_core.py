@@ -238,7 +238,7 @@ class _KKT:
     policy_jacobian / policy_vjp solve with the stage-wise system of _StageKKT (a Riccati
     recursion, or one sparse LU `full_lu` of the full masked matrix when the recursion does
     not apply); the reduced matrix K and its θ right-hand sides R are built only when
-    MPC.kkt_system asks for them (inspection, benchmarks), and `lu` factorizes K on access.
+    MPC.kkt_system asks for them (inspection, benchmarks).
     """
 
     free: np.ndarray  # (nw,) bool: variable not at an active bound
@@ -250,19 +250,6 @@ class _KKT:
     matrix: sp.csc_matrix | None = None  # K = [[H_FF, J_EFᵀ], [J_EF, 0]]
     rhs_theta: sp.csc_matrix | None = None  # R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ]
     u0_rows: np.ndarray | None = None  # for each u0 component, its row in K, or -1 if at an active bound
-    _lu: Any = None
-    _lu_done: bool = False
-
-    @property
-    def lu(self) -> Any:
-        """scipy SuperLU of the reduced `matrix`, or None if it is singular."""
-        if not self._lu_done:
-            try:
-                self._lu = spla.splu(self.matrix, permc_spec="COLAMD")
-            except RuntimeError:  # singular reduced KKT matrix (e.g. LICQ fails)
-                self._lu = None
-            self._lu_done = True
-        return self._lu
 
 
 # --------------------------------------------------------------------------------------
@@ -1088,7 +1075,7 @@ class MPC:
         return sol._kkt
 
     def kkt_system(self, sol: Solution) -> _KKT:
-        """The reduced KKT system at `sol` (cached on the solution); `.lu` factorizes it.
+        """The reduced KKT system at `sol` (cached on the solution), for inspection and baselines.
 
         Active set as in `_active_set`. Variables at active bounds are removed (their
         sensitivity is zero); equalities and active inequalities are kept:
