@@ -4,29 +4,42 @@ The MPC scheme V_θ(s) (paper eq. V_NLP), its action-value twin Q_θ(s, a) (eq. 
 input fixed to a) and the policy π_θ(s) = u0* are solved with CasADi. Their sensitivities
 come analytically from the primal-dual solution:
 
-- ∇θV and ∇θQ are the gradient of the Lagrangian w.r.t. θ at the solution (eq. V_Q_gradient);
-- ∂π/∂θ follows from the implicit function theorem on the KKT conditions restricted to the
-  active set. The reduced KKT matrix is sparse and factorized once (sparse LU) per solution,
-  then reused for every right-hand side (Jacobian rows, vector-Jacobian products).
+- ∇θV, ∇θQ (and ∂/∂s, ∂Q/∂a) are the gradient of the Lagrangian at the solution
+  (eq. V_Q_gradient): `MPC.value_gradient`, `MPC.lagrangian_gradient`;
+- ∂π/∂θ and ∂π/∂s follow from the implicit function theorem on the KKT conditions at the
+  active set (`MPC.active_set`: multipliers cleaned, stage-0 constraints on x_0 = s treated
+  as constants, ambiguous solutions polished by a Newton step). The KKT system is assembled
+  from per-stage blocks and solved by a Riccati recursion, one adjoint solve per direction
+  (`policy_vjp`) or per input (`policy_jacobian`); a singular stage block falls back to a
+  sparse LU of the full system, regularized if the system is singular, and such degenerate
+  gradients are counted (`MPC.degenerate_gradients`, `Solution.degenerate`).
 
-Reading order: ParametricOCP (the problem), Solution (what a solve returns), MPC (transcription,
-solvers, solve/solve_batch, sensitivities), MPCLayer (torch).
+Per-stage Functions are compiled to C when a compiler is available and cached on disk.
+
+Reading order: ParametricOCP (the problem), Solution and ActiveSet (what a solve returns),
+MPC (solvers, solve/solve_batch, sensitivities), MPCLayer (torch); internals after them.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import hashlib
 import multiprocessing
 import os
+import platform
+import shutil
+import subprocess
 import tempfile
 import time
+import warnings
 from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+import torch
 
 SOLVERS = ("ipopt", "fatrop", "sqp_hpipm")  # names accepted by MPC(..., solver=...)
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
@@ -36,41 +49,19 @@ HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (a
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# Active sets and KKT solves of the policy sensitivities (see MPC.active_set).
+AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
+POLISH_TOL = 1e-9  # primal feasibility and multiplier-sign tolerance of a polished solution (problem units)
+POLISH_MAX_ITER = 8  # active-set corrections tried by the polishing step
+REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver's solution fails
+ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT solve as ill-conditioned
+REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix
+REFINEMENT_STEPS = 5  # iterative-refinement steps after a regularized solve
 
 
 # --------------------------------------------------------------------------------------
 # The problem
 # --------------------------------------------------------------------------------------
-
-
-def _as_column(expr: Any, name: str) -> ca.SX:
-    """Return expr as an SX column vector or raise naming `name`."""
-    if expr is None:
-        return ca.SX(0, 1)
-    expr = ca.SX(expr)
-    if expr.size2() != 1 and expr.size1() == 1:
-        expr = expr.T
-    if expr.size2() != 1:
-        raise ValueError(f"{name} must be a vector expression, got shape {expr.shape}")
-    return expr
-
-
-def _check_symbolic(sym: ca.SX, name: str) -> None:
-    if not isinstance(sym, ca.SX) or not sym.is_valid_input():
-        raise TypeError(f"{name} must be a purely symbolic casadi.SX (from ca.SX.sym)")
-
-
-def _row_major(sym: ca.SX) -> ca.SX:
-    """Entries of a symbolic matrix as a column, in numpy's (row-major) order."""
-    return ca.vec(sym.T)
-
-
-def _entry_names(name: str, shape: tuple[int, int]) -> list[str]:
-    """Names of the scalar entries of a parameter: b -> b_0, b_1; A -> A_0_0, A_0_1, ..."""
-    rows, cols = shape
-    if cols == 1:
-        return [f"{name}_{i}" for i in range(rows)]
-    return [f"{name}_{i}_{j}" for i in range(rows) for j in range(cols)]
 
 
 class ParametricOCP:
@@ -174,6 +165,14 @@ class ParametricOCP:
         self._check_depends_only(self.h_terminal, allowed_terminal, "h_terminal")
         self._check_depends_only(self.cost_offset, [self.theta_flat, self.p_flat], "cost_offset")
 
+    def slack_penalty(self, sigma: ca.SX, terminal: bool = False) -> ca.SX:
+        """ρ(σ) = h_weightᵀσ + ½ σᵀ diag(h_quadratic_weight) σ (the terminal weights if `terminal`)."""
+        if terminal:
+            w, w2 = self.h_terminal_weight, self.h_terminal_quadratic_weight
+        else:
+            w, w2 = self.h_weight, self.h_quadratic_weight
+        return ca.dot(w, sigma) + 0.5 * ca.dot(w2, sigma**2)
+
     @staticmethod
     def _weight(w: Any, n: int, name: str, required: bool = False) -> np.ndarray:
         if w is None:
@@ -223,7 +222,14 @@ class Solution:
     lam_x: np.ndarray
     P: np.ndarray
     solver: str = "ipopt"
-    _kkt: Any = dataclasses.field(default=None, repr=False, compare=False)
+    g: np.ndarray | None = dataclasses.field(default=None, repr=False)  # constraint values at w (from the solver)
+    _kkt: Any = dataclasses.field(default=None, repr=False, compare=False)  # cached ActiveSet
+
+    @property
+    def degenerate(self) -> bool:
+        """True once a policy sensitivity of this solution met a singular or ill-conditioned
+        KKT system (the gradient returned is a regularized best effort); see MPC.active_set."""
+        return bool(self._kkt is not None and self._kkt.degenerate)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -232,426 +238,42 @@ class Solution:
 
 
 @dataclasses.dataclass
-class _KKT:
-    """The KKT system of one solution at its active set (see MPC.kkt_system).
+class ActiveSet:
+    """The active set of one solution and the primal-dual point its sensitivities use.
 
-    policy_jacobian / policy_vjp solve with the stage-wise system of _StageKKT (a Riccati
-    recursion, or one sparse LU `full_lu` of the full masked matrix when the recursion does
-    not apply); the reduced matrix K and its θ right-hand sides R are built only when
-    MPC.kkt_system asks for them (inspection, benchmarks).
+    Returned (and cached on the solution) by `MPC.active_set`. Masks are in the layout of
+    the problem that was solved (`MPC.transcription(sol.kind)`):
+        free (nw,) bool: the variable is not at an active bound;
+        keep_rows (ng,) bool: equality or active inequality kept in the KKT system
+            (stage-0 rows that act on fixed quantities only are constants, not kept);
+        w (nw,), lam_g (ng,): the point of the sensitivities, the solver's solution with
+            inactive multipliers set to zero, or its polished version (`polished`);
+        polished: a Newton step on the identified active set refined the solution;
+        degenerate: the KKT matrix was singular or ill-conditioned, or polishing found no
+            consistent active set: gradients at this solution are best-effort (counted).
     """
 
-    free: np.ndarray  # (nw,) bool: variable not at an active bound
-    keep_rows: np.ndarray  # (ng,) bool: equality or active inequality
-    lam_g_clean: np.ndarray  # multipliers with the inactive ones set to zero
-    full_lu: Any = None  # SuperLU of the full masked matrix, or None if singular
+    free: np.ndarray
+    keep_rows: np.ndarray
+    w: np.ndarray
+    lam_g: np.ndarray
+    polished: bool = False
+    degenerate: bool = False
+    full_lu: Any = None  # sparse LU of the full masked KKT matrix (fallback path), once computed
     full_factorized: bool = False
-    stage_blocks: tuple | None = None  # nonzeros of the stage blocks (_StageKKT.blocks)
-    matrix: sp.csc_matrix | None = None  # K = [[H_FF, J_EFᵀ], [J_EF, 0]]
-    rhs_theta: sp.csc_matrix | None = None  # R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ]
-    u0_rows: np.ndarray | None = None  # for each u0 component, its row in K, or -1 if at an active bound
+    regularized: bool = False  # full_lu factorizes the regularized matrix (K singular)
+    matrix: Any = None  # the full masked KKT matrix the LU factorizes
+    counted: bool = False  # already counted in MPC.degenerate_gradients
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(nw + ng,) 1.0 for kept unknowns [free w, kept rows], 0.0 for masked ones."""
+        return np.concatenate([self.free, self.keep_rows]).astype(float)
 
 
 # --------------------------------------------------------------------------------------
 # The MPC
 # --------------------------------------------------------------------------------------
-
-
-class _Transcription:
-    """Multiple-shooting NLP of one problem kind, variables and constraints in stage order.
-
-    Stage k < N has variables [x_k, u_k, σ_k] and constraints [gap_k, (x_0 - s), (u_0 - a), h_k - σ_k];
-    stage N has [x_N, σ_N] and [h^f - σ_N]. This is the order fatrop needs.
-    """
-
-    def __init__(self, ocp: ParametricOCP, with_action: bool) -> None:
-        nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
-        s, a = ca.SX.sym("s", nx), ca.SX.sym("a", nu)
-        self.P = ca.vertcat(s, a, ocp.theta_flat, ocp.p_flat)
-        stage_fn = ca.Function("stage", [ocp.x, ocp.u, ocp.theta_flat, ocp.p_flat],
-                               [ocp.dynamics, ocp.stage_cost, ocp.h])
-        term_fn = ca.Function("terminal", [ocp.x, ocp.theta_flat, ocp.p_flat], [ocp.terminal_cost, ocp.h_terminal])
-
-        xs = [ca.SX.sym(f"x_{k}", nx) for k in range(N + 1)]
-        us = [ca.SX.sym(f"u_{k}", nu) for k in range(N)]
-        sig = [ca.SX.sym(f"sigma_{k}", nh) for k in range(N)]
-        sigN = ca.SX.sym("sigma_N", nhf)
-
-        w, lbw, ubw, g, lbg, ubg = [], [], [], [], [], []
-        self.idx_x, self.idx_u, self.idx_sig = [], [], []
-        self.idx_gap, self.idx_h = [], []
-        self.idx_s = self.idx_a = np.zeros(0, int)
-        stage_nx, stage_nu, stage_ng = [], [], []
-        nw = ng = 0
-        objective = ocp.cost_offset
-        th, pp = ocp.theta_flat, ocp.p_flat
-
-        def add_var(v: ca.SX, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
-            nonlocal nw
-            w.append(v), lbw.append(lb), ubw.append(ub)
-            nw += v.numel()
-            return np.arange(nw - v.numel(), nw)
-
-        def add_con(c: ca.SX, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
-            nonlocal ng
-            g.append(c), lbg.append(lb), ubg.append(ub)
-            ng += c.numel()
-            return np.arange(ng - c.numel(), ng)
-
-        for k in range(N):
-            self.idx_x.append(add_var(xs[k], np.full(nx, -np.inf), np.full(nx, np.inf)))
-            u_lb, u_ub = (np.full(nu, -np.inf), np.full(nu, np.inf)) if (with_action and k == 0) else (ocp.u_lb, ocp.u_ub)
-            self.idx_u.append(add_var(us[k], u_lb, u_ub))
-            self.idx_sig.append(add_var(sig[k], np.zeros(nh), np.full(nh, np.inf)))
-            f_k, l_k, h_k = stage_fn(xs[k], us[k], th, pp)
-            self.idx_gap.append(add_con(xs[k + 1] - f_k, np.zeros(nx), np.zeros(nx)))
-            ng_gap = ng
-            if k == 0:
-                self.idx_s = add_con(xs[0] - s, np.zeros(nx), np.zeros(nx))
-                if with_action:
-                    self.idx_a = add_con(us[0] - a, np.zeros(nu), np.zeros(nu))
-            self.idx_h.append(add_con(h_k - sig[k], np.full(nh, -np.inf), np.zeros(nh)))
-            stage_nx.append(nx), stage_nu.append(nu + nh), stage_ng.append(ng - ng_gap)
-            penalty = ca.dot(ocp.h_weight, sig[k]) + 0.5 * ca.dot(ocp.h_quadratic_weight, sig[k] ** 2)
-            objective += ocp.gamma**k * (l_k + penalty)
-        self.idx_x.append(add_var(xs[N], np.full(nx, -np.inf), np.full(nx, np.inf)))
-        self.idx_sigN = add_var(sigN, np.zeros(nhf), np.full(nhf, np.inf))
-        vf, hf = term_fn(xs[N], th, pp)
-        ng_before = ng
-        self.idx_hN = add_con(hf - sigN, np.full(nhf, -np.inf), np.zeros(nhf))
-        stage_nx.append(nx), stage_nu.append(nhf), stage_ng.append(ng - ng_before)
-        penaltyN = ca.dot(ocp.h_terminal_weight, sigN) + 0.5 * ca.dot(ocp.h_terminal_quadratic_weight, sigN**2)
-        objective += ocp.gamma**N * (vf + penaltyN)
-
-        self.idx_x, self.idx_u = np.array(self.idx_x), np.array(self.idx_u)
-        self.idx_sig = np.array(self.idx_sig).reshape(N, nh)
-        self.idx_gap, self.idx_h = np.array(self.idx_gap), np.array(self.idx_h).reshape(N, nh)
-        self.w, self.g, self.f = ca.vertcat(*w), ca.vertcat(*g), objective
-        self.lbw, self.ubw = np.concatenate(lbw), np.concatenate(ubw)
-        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
-        self.is_equality = self.lbg == self.ubg
-        self.stage_structure = dict(N=N, nx=stage_nx, nu=stage_nu, ng=stage_ng)
-        self.nw, self.ng = nw, ng
-        self.with_action = with_action
-
-        # Sensitivity building blocks, one CasADi Function each, built once.
-        lam_g = ca.SX.sym("lam_g", ng)
-        lagrangian = self.f + ca.dot(lam_g, self.g)
-        n_s, n_a, n_theta = nx, nu, ocp.theta_flat.numel()
-        theta_in_P = slice(n_s + n_a, n_s + n_a + n_theta)
-        self._lagrangian, self._lam_g = lagrangian, lam_g
-        self._kkt_blocks: ca.Function | None = None
-        self.lagrangian_gradient = ca.Function(
-            "lagrangian_gradient_P", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.P)])
-        self.constraints = ca.Function("constraints", [self.w, self.P], [self.g, self.f])
-        self.theta_in_P = theta_in_P
-        self.ocp = ocp
-        self._stage_kkt: dict[bool, _StageKKT] = {}
-
-    @property
-    def kkt_blocks(self) -> ca.Function:
-        """(w, lam_g, P) -> whole-NLP H, J, ∂∇L/∂θ, ∂g/∂θ (built on first use: it takes seconds)."""
-        if self._kkt_blocks is None:
-            grad_w = ca.gradient(self._lagrangian, self.w)
-            theta = self.ocp.theta_flat
-            self._kkt_blocks = ca.Function(
-                "kkt_blocks", [self.w, self._lam_g, self.P],
-                [ca.hessian(self._lagrangian, self.w)[0], ca.jacobian(self.g, self.w),
-                 ca.jacobian(grad_w, theta), ca.jacobian(self.g, theta)],
-                ["w", "lam_g", "P"], ["H", "J", "H_theta", "J_theta"])
-        return self._kkt_blocks
-
-    def stage_kkt(self, jit: bool = False) -> "_StageKKT":
-        """The per-stage KKT assembly of this transcription (built on first use)."""
-        if jit not in self._stage_kkt:
-            self._stage_kkt[jit] = _StageKKT(self.ocp, self, jit)
-        return self._stage_kkt[jit]
-
-
-JIT_FLAGS = ["-O1"]  # C compiler flags for jit-compiled per-stage Functions
-_JIT_DIR: str | None = None  # one temporary folder per process for the generated C and .so files
-
-
-def _jit_options() -> dict:
-    """CasADi jit options that keep the generated files out of the working directory."""
-    global _JIT_DIR
-    if _JIT_DIR is None:
-        _JIT_DIR = tempfile.mkdtemp(prefix="mpc_core_jit_")
-    return {"jit": True, "compiler": "shell",
-            "jit_options": {"flags": JIT_FLAGS, "verbose": False, "directory": _JIT_DIR + os.sep}}
-
-
-def _stage_function(name: str, inputs: list, outputs: list, jit: bool) -> ca.Function:
-    """A per-stage Function; with jit, compiled by the C compiler when one is available."""
-    fn = ca.Function(name, inputs, outputs)
-    if not jit:
-        return fn
-    try:
-        compiled = ca.Function(name, inputs, outputs, _jit_options())
-        compiled(*[np.zeros(i.shape) for i in inputs])  # compile now; fails without a compiler
-        return compiled
-    except Exception as err:  # noqa: BLE001  (no compiler: CasADi's virtual machine)
-        import warnings
-
-        warnings.warn(f"jit compilation of {name} failed ({str(err).splitlines()[0][:120]}); using CasADi's VM")
-        return fn
-
-
-def _nonzeros(m: ca.SX) -> ca.SX:
-    """The structural nonzeros of m (CCS order) as a dense column."""
-    return ca.vertcat(*m.nonzeros()) if m.nnz() else ca.SX(0, 1)
-
-
-class _StageKKT:
-    """The full KKT matrix of a _Transcription, assembled from per-stage blocks.
-
-    Unknowns are [w, λ] in the transcription's order. The Lagrangian is a sum of stage terms
-    (stage k: variables z_k = [x_k, u_k, σ_k], constraints [gap_k, h_k]; x_{k+1} enters gap_k
-    linearly), so its Hessian is block diagonal and each constraint block touches one stage:
-    one mapped Function evaluates all stage blocks, optionally as compiled C code. The pattern
-    is fixed; the active set enters by masking: a variable at an active bound gets an identity
-    row and column, a dropped inequality row a −identity one. The solution of this system
-    equals that of the reduced system of `MPC.kkt_system` (masked unknowns are zero).
-    The θ-derivative of the KKT residual is never formed: vᵀ(∂KKT/∂θ) is one adjoint
-    evaluation per stage (Jacobian-times-vector).
-    """
-
-    def __init__(self, ocp: ParametricOCP, prob: _Transcription, jit: bool) -> None:
-        nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
-        th, pp = ocp.theta_flat, ocp.p_flat
-        sig, sigN = ca.SX.sym("sigma", nh), ca.SX.sym("sigma_N", nhf)
-        lam, lamN = ca.SX.sym("lam", nx + nh), ca.SX.sym("lam_N", nhf)
-        c = ca.SX.sym("discount")
-        z, zN = ca.vertcat(ocp.x, ocp.u, sig), ca.vertcat(ocp.x, sigN)
-        cons = ca.vertcat(-ocp.dynamics, ocp.h - sig)  # gap_k = x_{k+1} - f: its z-dependent part
-        consN = ocp.h_terminal - sigN
-        penalty = ca.dot(ocp.h_weight, sig) + 0.5 * ca.dot(ocp.h_quadratic_weight, sig**2)
-        penaltyN = ca.dot(ocp.h_terminal_weight, sigN) + 0.5 * ca.dot(ocp.h_terminal_quadratic_weight, sigN**2)
-        lag = c * (ocp.stage_cost + penalty) + ca.dot(lam, cons)
-        lagN = c * (ocp.terminal_cost + penaltyN) + ca.dot(lamN, consN)
-        H, J = ca.hessian(lag, z)[0], ca.jacobian(cons, z)
-        HN, JN = ca.hessian(lagN, zN)[0], ca.jacobian(consN, zN)
-        dz, dlam = ca.SX.sym("dz", z.numel()), ca.SX.sym("dlam", nx + nh)
-        dzN, dlamN = ca.SX.sym("dz_N", zN.numel()), ca.SX.sym("dlam_N", nhf)
-        adj = ca.gradient(ca.dot(dz, ca.gradient(lag, z)) + ca.dot(dlam, cons), th)
-        adjN = ca.gradient(ca.dot(dzN, ca.gradient(lagN, zN)) + ca.dot(dlamN, consN), th)
-
-        self._sym = dict(z=z, zN=zN, lam=lam, lamN=lamN, th=th, pp=pp, c=c, H=H, J=J, HN=HN, JN=JN,
-                         lag=lag, lagN=lagN, cons=cons, consN=consN)
-        self._jit, self._pipelines = jit, {}
-        stage = _stage_function("stage_kkt", [z, lam, th, pp, c], [_nonzeros(H), _nonzeros(J)], jit)
-        terminal = _stage_function("terminal_kkt", [zN, lamN, th, pp, c], [_nonzeros(HN), _nonzeros(JN)], jit)
-        stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
-        terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
-        self.stage_map = stage.map(N)
-        self.stage_adj_map = stage_adj.map(N, [False] * 7, [True])  # summed over the stages
-        self.terminal, self.terminal_adj = terminal, terminal_adj
-        self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
-        self.discountN = ocp.gamma**N
-        self.theta_in_P, self.p_in_P = prob.theta_in_P, slice(prob.theta_in_P.stop, None)
-        self._n_P = prob.P.numel()
-
-        nw, ng = prob.nw, prob.ng
-        self.nw, self.n = nw, nw + ng
-        # Stage-wise index maps: columns are stages.
-        self.var_idx = np.concatenate([prob.idx_x[:N], prob.idx_u, prob.idx_sig], axis=1).T  # (nz, N)
-        self.con_idx = np.concatenate([prob.idx_gap, prob.idx_h], axis=1).T  # (nx + nh, N)
-        self.varN_idx = np.concatenate([prob.idx_x[N], prob.idx_sigN])
-        self.conN_idx = np.asarray(prob.idx_hN)
-
-        rows, cols, src = [], [], []  # entries of K: row, column, position in the value vector
-        offset = 0
-
-        def add_block(sparsity: ca.Sparsity, row_map: np.ndarray, col_map: np.ndarray, transpose: bool) -> None:
-            """Entries of a stage block: local (i, j) -> (row_map[i, k], col_map[j, k]), value per stage."""
-            nonlocal offset
-            i, j = (np.asarray(a, int) for a in sparsity.get_triplet())
-            nnz = i.size
-            stages = row_map.shape[1]
-            r = row_map[i].T.ravel()  # stage-major: k * nnz + entry
-            cl = col_map[j].T.ravel()
-            s = offset + np.arange(nnz * stages)
-            rows.append(r), cols.append(cl), src.append(s)
-            if transpose:
-                rows.append(cl), cols.append(r), src.append(s)
-            offset += nnz * stages
-
-        self.nz, self.nr, self.nh, self.nzN, self.nhf = z.numel(), nu + nh, nh, zN.numel(), nhf
-        self.H_ij, self.HN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, HN))
-        self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
-        add_block(H.sparsity(), self.var_idx, self.var_idx, False)
-        add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
-        add_block(HN.sparsity(), self.varN_idx[:, None], self.varN_idx[:, None], False)
-        add_block(JN.sparsity(), nw + self.conN_idx[:, None], self.varN_idx[:, None], True)
-        # Constant unit entries: gap_k w.r.t. x_{k+1}, x_0 - s, u_0 - a.
-        unit_rows = [nw + prob.idx_gap.ravel(), nw + np.asarray(prob.idx_s), nw + np.asarray(prob.idx_a, int)]
-        unit_cols = [prob.idx_x[1:].ravel(), prob.idx_x[0], prob.idx_u[0][:len(prob.idx_a)]]
-        unit_r, unit_c = np.concatenate(unit_rows), np.concatenate(unit_cols)
-        rows += [unit_r, unit_c]
-        cols += [unit_c, unit_r]
-        src += [np.full(unit_r.size, -1)] * 2
-        entry_rows, entry_cols, entry_src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
-        self.entry_rows, self.entry_cols = entry_rows, entry_cols
-        self.entry_src = np.where(entry_src < 0, offset, entry_src)  # value vector ends with a 1
-        diag = np.arange(self.n)
-        keys = np.concatenate([entry_cols * self.n + entry_rows, diag * self.n + diag])
-        unique, self.slot = np.unique(keys, return_inverse=True)
-        self.indices = (unique % self.n).astype(np.int32)
-        self.indptr = np.searchsorted(unique // self.n, np.arange(self.n + 1)).astype(np.int32)
-        self.diag_sign = np.concatenate([np.ones(nw), -np.ones(ng)])
-
-    def hessian_function(self, upper: bool) -> ca.Function:
-        """Hessian of the Lagrangian lam_f·f + lam_gᵀg w.r.t. w from the (compiled) stage blocks,
-        as nlpsol's `hess_lag` option wants it: (x, p, lam_f, lam_g) -> H (upper triangle if
-        `upper`, as IPOPT takes it; else the full symmetric matrix)."""
-        nz, N, nw = self.nz, self.var_idx.shape[1], self.nw
-        x, p = ca.MX.sym("x", nw), ca.MX.sym("p", self._n_P)
-        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n - nw)
-        th, pp = p[self.theta_in_P.start:self.theta_in_P.stop], p[self.p_in_P.start:]
-        Z = ca.reshape(x[self.var_idx.ravel(order="F").tolist()], nz, N)
-        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], self.con_idx.shape[0], N)
-        Hv, _ = self.stage_map(Z, LAM, th, pp, lam_f * ca.DM(self.discount))
-        HNv, _ = self.terminal(x[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()], th, pp,
-                               lam_f * self.discountN)
-        values = ca.vertcat(ca.vec(Hv), HNv)
-        hi, hj = self.H_ij
-        rows = np.concatenate([self.var_idx[hi].T.ravel(), self.varN_idx[self.HN_ij[0]]])
-        cols = np.concatenate([self.var_idx[hj].T.ravel(), self.varN_idx[self.HN_ij[1]]])
-        keep = np.flatnonzero(rows <= cols) if upper else np.arange(rows.size)
-        order = keep[np.lexsort((rows[keep], cols[keep]))]  # column-major (CCS) order
-        sparsity = ca.Sparsity.triplet(nw, nw, rows[order].tolist(), cols[order].tolist())
-        H = ca.MX(sparsity, values[order.tolist()])
-        return ca.Function("stagewise_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"])
-
-    def _riccati_steps(self) -> tuple[ca.Function, ca.Function, ca.Function]:
-        """(backward step, terminal step, θ-adjoint) of the Riccati recursion as SX Functions.
-
-        The backward step evaluates the masked stage blocks and eliminates the stage: inputs
-        (z_k, λ_k, θ, p, c_k, mask_z, mask_c, P_{k+1}), outputs (P_k, G_k⁻¹F_k, G_k⁻¹, F_k, [A_k B_k]).
-        Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers of h_k) and the
-        dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ], [D, E]]
-        (E: -1 on dropped rows), F_k = [H_ρx + BᵀP_{k+1}A; C] and P_k = H_xx + AᵀP_{k+1}A - F_kᵀG_k⁻¹F_k
-        (the Schur complement). ca.solve factorizes G_k symbolically (QR): a singular G_k
-        gives non-finite numbers, which the caller detects.
-        """
-        s = self._sym
-        nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
-        mz, mc = ca.SX.sym("mask_z", nz), ca.SX.sym("mask_c", nx + nh)
-        P_next = ca.SX.sym("P_next", nx, nx)
-        Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
-        Jm = ca.densify(s["J"]) * (mc @ mz.T)
-        AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
-        Hh = Hm + AB.T @ P_next @ AB
-        G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
-        F = ca.vertcat(Hh[nx:, :nx], C)
-        GF, Ginv = ca.solve(G, F), ca.solve(G, ca.SX.eye(nr + nh))
-        P = Hh[:nx, :nx] - F.T @ GF
-        backward = ca.Function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
-                               [0.5 * (P + P.T), GF, Ginv, F, AB])
-        mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
-        HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
-        JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
-        GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
-        FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
-        GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
-        PN = HNm[:nx, :nx] - FN.T @ GFN
-        terminal = ca.Function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
-                               [0.5 * (PN + PN.T), GFN])
-        dz, dlam = ca.SX.sym("dz", nz), ca.SX.sym("dlam", nx + nh)
-        dzN, dlamN = ca.SX.sym("dz_N", self.nzN), ca.SX.sym("dlam_N", self.nhf)
-        grad = ca.gradient(ca.dot(dz, ca.gradient(s["lag"], s["z"])) + ca.dot(dlam, s["cons"]), s["th"])
-        gradN = ca.gradient(ca.dot(dzN, ca.gradient(s["lagN"], s["zN"])) + ca.dot(dlamN, s["consN"]), s["th"])
-        adjoint = ca.Function("riccati_adjoint", [s["z"], s["lam"], s["th"], s["pp"], s["c"], dz, dlam], [grad])
-        adjointN = ca.Function("riccati_adjoint_N", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], dzN, dlamN],
-                               [gradN])
-        if self._jit:
-            backward, terminal, adjoint, adjointN = (
-                _stage_function(f.name(), f.sx_in(), f.call(f.sx_in()), True)
-                for f in (backward, terminal, adjoint, adjointN))
-        return backward, terminal, adjoint, adjointN
-
-    def compiled_sensitivity(self, m: int) -> ca.Function:
-        """One Function for Vᵀ∂u0/∂θ-type products (V-problems): (w, lam_g, P, mask, V (nu × m))
-        -> (n_theta × m) = -Rᵀ K⁻¹ E V, the Riccati recursion and the θ-adjoint included."""
-        if m in self._pipelines:
-            return self._pipelines[m]
-        if "steps" not in self._pipelines:
-            self._pipelines["steps"] = self._riccati_steps()
-        backward, terminal, adjoint, adjointN = self._pipelines["steps"]
-        nx, nr, nh, nz, N, nw = self.idx_x.shape[1], self.nr, self.nh, self.nz, self.var_idx.shape[1], self.nw
-        n_rho, nu = nr + nh, self.idx_u0.size
-        w, lam_g, P = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P)
-        mask, V = ca.MX.sym("mask", self.n), ca.MX.sym("V", nu, m)
-        th, pp = P[self.theta_in_P.start:self.theta_in_P.stop], P[self.p_in_P.start:]
-        var_f, con_f = self.var_idx.ravel(order="F").tolist(), (self.nw + self.con_idx).ravel(order="F").tolist()
-        Z = ca.reshape(w[var_f], nz, N)
-        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], nx + nh, N)
-        MZ, MC = ca.reshape(mask[var_f], nz, N), ca.reshape(mask[con_f], nx + nh, N)
-        zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
-        mzN, mcN = mask[self.varN_idx.tolist()], mask[(self.nw + self.conN_idx).tolist()]
-        disc = ca.DM(self.discount)
-        PN, GFN = terminal(zN, lamN, th, pp, self.discountN, mzN, mcN)
-        # Backward recursion, unrolled (CasADi's mapaccum costs tens of µs per step here).
-        P_next, steps = PN, [None] * N
-        for k in range(N - 1, -1, -1):
-            steps[k] = backward(Z[:, k], LAM[:, k], th, pp, disc[0, k], MZ[:, k], MC[:, k], P_next)
-            P_next = steps[k][0]
-        x, P_k, GF_k, Ginv_k = ca.SX.sym("x", nx, m), ca.SX.sym("P", nx, nx), ca.SX.sym("GF", n_rho, nx), \
-            ca.SX.sym("Ginv", n_rho, n_rho)
-        F_k, AB_k, b_k = ca.SX.sym("F", n_rho, nx), ca.SX.sym("AB", nx, nz), ca.SX.sym("b", n_rho, m)
-        rho = Ginv_k @ b_k - GF_k @ x
-        first = ca.Function("riccati_first", [F_k, Ginv_k, b_k], [Ginv_k @ b_k, -F_k.T @ (Ginv_k @ b_k)])
-        step = ca.Function("riccati_forward", [x, P_k, GF_k], [-P_k @ x, -GF_k @ x])
-        b0 = ca.vertcat(V * (mask[self.idx_u0.tolist()] @ ca.DM.ones(1, m)), ca.MX(n_rho - nu, m))
-        rho0, lam0 = first(steps[0][3], steps[0][2], b0)  # x_0 = 0: the initial state is fixed
-        X, LAMs, RHO = [ca.MX(nx, m)], [lam0], [rho0]
-        for k in range(1, N):
-            X.append(steps[k - 1][4] @ ca.vertcat(X[-1], RHO[-1][:nr, :]))
-            lam_k, rho_k = step(X[-1], steps[k][0], steps[k][1])
-            LAMs.append(lam_k), RHO.append(rho_k)
-        xN = steps[N - 1][4] @ ca.vertcat(X[-1], RHO[-1][:nr, :])
-        X, RHO = ca.horzcat(*X), ca.horzcat(*RHO)
-        LAM_next = ca.horzcat(*LAMs[1:], -PN @ xN)  # multiplier of gap_k is λ_{k+1}
-        rhoN = -GFN @ xN
-        rep = [k for k in range(N) for _ in range(m)]
-        adj = adjoint.map(N * m)(
-            Z[:, rep], LAM[:, rep], th, pp, disc[:, rep], ca.vertcat(X, RHO[:nr, :]),
-            ca.vertcat(LAM_next, RHO[nr:, :]))
-        grad = ca.horzcat(*[ca.sum2(adj[:, [k * m + j for k in range(N)]]) for j in range(m)])
-        gradN = ca.horzcat(*[adjointN(zN, lamN, th, pp, self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
-                                      rhoN[self.nzN - nx:, j]) for j in range(m)])
-        fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [-(grad + gradN)])
-        self._pipelines[m] = fn
-        return fn
-
-    def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return P[self.theta_in_P], P[self.p_in_P]
-
-    def blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
-        th, pp = self._split_P(P)
-        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount)
-        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN)
-        return np.asarray(Hv), np.asarray(Jv), np.asarray(HNv).ravel(), np.asarray(JNv).ravel()
-
-    def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
-        """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
-        Hv, Jv, HNv, JNv = blocks
-        values = np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
-        entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
-        data = np.bincount(self.slot, weights=np.concatenate([entries, self.diag_sign * (1.0 - mask)]),
-                           minlength=self.indices.size)
-        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-
-    def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """yᵀ ∂(KKT residual)/∂θ = y_wᵀ ∂²L/∂w∂θ + y_λᵀ ∂g/∂θ for one y (n,), (n_theta,)."""
-        th, pp = self._split_P(P)
-        y_w, y_l = y[:self.nw], y[self.nw:]
-        out = self.stage_adj_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount,
-                                 y_w[self.var_idx], y_l[self.con_idx])
-        outN = self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN,
-                                 y_w[self.varN_idx], y_l[self.conN_idx])
-        return np.asarray(out).ravel() + np.asarray(outN).ravel()
 
 
 class MPC:
@@ -669,10 +291,15 @@ class MPC:
             options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
-        jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints) to C
-            and use them for the sensitivities and as the Hessian of the Lagrangian of the
-            "ipopt" and "sqp_hpipm" solvers (needs a C compiler, compiles for seconds on first
-            use; without a compiler they run in CasADi's virtual machine, with a warning).
+        jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
+            steps) to C and use them for the sensitivities and as the Hessian of the Lagrangian
+            of the "ipopt" and "sqp_hpipm" solvers. None (default): compile if a C compiler
+            exists, else CasADi's virtual machine with one warning per process; True: compile
+            (VM with a warning if that fails); False: VM. Compiled code is cached on disk
+            (`cache_dir()`: $MPC_RL_CACHE_DIR, else ~/.cache/mpc-rl), keyed by the generated
+            C source: the first process compiles for seconds (~15 s for chain_mass with
+            n_mass=5), later ones with the same problem load it (`compile_stats()`).
+            `self.jit` is the resolved bool.
     """
 
     def __init__(
@@ -686,7 +313,7 @@ class MPC:
         fallback: bool = True,
         solver_options: Mapping[str, Any] | None = None,
         active_set_tol: float = 1e-12,
-        jit: bool = False,
+        jit: bool | None = None,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
@@ -695,7 +322,7 @@ class MPC:
                              "use 'ipopt' or 'fatrop'")
         self.ocp, self.solver, self.fallback = ocp, solver, fallback
         self.tol, self.max_iter, self.active_set_tol = float(tol), int(max_iter), float(active_set_tol)
-        self.jit = bool(jit)
+        self.jit = _resolve_jit(jit)
         self.solver_options = dict(solver_options or {})
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
@@ -718,6 +345,7 @@ class MPC:
         self._solvers: dict[tuple[str, str, bool], ca.Function] = {}
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self._pool_workers = 0
+        self.degenerate_gradients = 0  # sensitivities so far whose KKT matrix was singular or ill-conditioned
 
     # ---- θ and p handling -------------------------------------------------------------
 
@@ -759,28 +387,24 @@ class MPC:
         return flat
 
     def _parse_theta(self, theta: Any) -> np.ndarray:
-        if theta is None:
-            return self._theta.copy()
-        if isinstance(theta, Mapping):
-            return self._flatten(theta, self._theta_shapes, self._theta, "theta")
-        vec = np.asarray(theta, dtype=float)
-        if vec.shape != (self.n_theta,):
-            raise ValueError(f"theta has shape {vec.shape}, expected ({self.n_theta},) laid out as mpc.theta_names")
-        if not np.all(np.isfinite(vec)):
-            raise ValueError("theta contains NaN or inf")
-        return vec.copy()
+        """θ as given to solve (None, flat (n_theta,) or partial dict) -> flat copy."""
+        return self._parse_group(theta, self._theta_shapes, self._theta, "theta")
 
     def _parse_p(self, p: Any) -> np.ndarray:
-        if p is None:
-            return self.p0
-        if isinstance(p, Mapping):
-            return self._flatten(p, self._p_shapes, self.p0, "p")
-        vec = np.asarray(p, dtype=float)
-        if vec.shape != (self.n_p,):
-            raise ValueError(f"p has shape {vec.shape}, expected ({self.n_p},) laid out as mpc.p_names")
+        """p as given to solve (None, flat (n_p,) or partial dict) -> flat copy."""
+        return self._parse_group(p, self._p_shapes, self.p0, "p")
+
+    def _parse_group(self, value: Any, shapes: dict, default: np.ndarray, group: str) -> np.ndarray:
+        if value is None:
+            return default.copy()
+        if isinstance(value, Mapping):
+            return self._flatten(value, shapes, default, group)
+        vec = np.asarray(value, dtype=float)
+        if vec.shape != default.shape:
+            raise ValueError(f"{group} has shape {vec.shape}, expected {default.shape} laid out as mpc.{group}_names")
         if not np.all(np.isfinite(vec)):
-            raise ValueError("p contains NaN or inf")
-        return vec
+            raise ValueError(f"{group} contains NaN or inf")
+        return vec.copy()
 
     def _parse_vector(self, v: Any, n: int, name: str) -> np.ndarray:
         vec = np.asarray(v, dtype=float)
@@ -792,15 +416,17 @@ class MPC:
 
     # ---- solvers --------------------------------------------------------------------------
 
-    def _get_solver(self, kind: str, solver: str, warm: bool) -> ca.Function:
-        """The nlpsol of one (problem kind, solver, warm) combination, built on first use."""
-        key = (kind, solver, warm)
+    def _get_solver(self, kind: str, solver: str, warm: bool, tol: float | None = None) -> ca.Function:
+        """The nlpsol of one (problem kind, solver, warm, tol) combination, built on first use
+        (tol None: the MPC's tolerance)."""
+        key = (kind, solver, warm, tol)
         if key not in self._solvers:
+            tol_nlp = self.tol if tol is None else tol
             prob = self._problems[kind]
             nlp = {"x": prob.w, "f": prob.f, "g": prob.g, "p": prob.P}
             opts: dict[str, Any] = {"print_time": False}
             if solver == "ipopt":
-                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": self.tol,
+                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": tol_nlp,
                              "ipopt.max_iter": self.max_iter})
                 if warm:
                     opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
@@ -809,8 +435,8 @@ class MPC:
                                  "ipopt.warm_start_slack_bound_frac": 1e-9,
                                  "ipopt.warm_start_mult_bound_push": 1e-9})
             elif solver == "sqp_hpipm":  # exact-Hessian SQP, structured QPs (Riccati) by HPIPM
-                s, qp_tol = prob.stage_structure, min(HPIPM_TOL, self.tol)
-                opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": self.tol, "tol_du": self.tol,
+                s, qp_tol = prob.stage_structure, min(HPIPM_TOL, tol_nlp)
+                opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": tol_nlp, "tol_du": tol_nlp,
                              "print_header": False, "print_iteration": False, "print_status": False,
                              "qpsol_options": {"N": s["N"], "nx": s["nx"], "nu": s["nu"], "ng": s["ng"],
                                                "error_on_fail": False,
@@ -820,7 +446,7 @@ class MPC:
             else:  # fatrop
                 opts.update({"structure_detection": "manual", **prob.stage_structure,
                              "equality": [bool(e) for e in prob.is_equality],
-                             "fatrop.print_level": 0, "fatrop.tol": self.tol, "fatrop.max_iter": self.max_iter})
+                             "fatrop.print_level": 0, "fatrop.tol": tol_nlp, "fatrop.max_iter": self.max_iter})
                 if warm:
                     opts.update({"fatrop.mu_init": WARM_MU_INIT, "fatrop.bound_push": 1e-9, "fatrop.bound_frac": 1e-9})
             opts.update({k: v for k, v in self.solver_options.items() if k.split(".")[0] in (solver, "print_time")})
@@ -908,9 +534,10 @@ class MPC:
             lam_x[iu0] = np.where(at_bound, zeta, 0.0)
         return lam_g, lam_x
 
-    def _solve_nlp(self, kind: str, solver: str, P: np.ndarray, warm_start: Solution | None) -> Solution:
+    def _solve_nlp(self, kind: str, solver: str, P: np.ndarray, warm_start: Solution | None,
+                   tol: float | None = None) -> Solution:
         prob = self._problems[kind]
-        nlpsol = self._get_solver(kind, solver, warm_start is not None)
+        nlpsol = self._get_solver(kind, solver, warm_start is not None, tol)
         guess = self._initial_guess(kind, P, warm_start)
         t0 = time.perf_counter()
         try:
@@ -921,11 +548,12 @@ class MPC:
             iterations = int(stats.get("iter_count", 0))
             w = np.asarray(res["x"]).ravel()
             lam_g, lam_x = np.asarray(res["lam_g"]).ravel(), np.asarray(res["lam_x"]).ravel()
+            g = np.asarray(res["g"]).ravel()
             value = float(res["f"])
         except RuntimeError as err:  # an exception inside the solver plugin
             status, success, iterations = f"exception: {str(err).splitlines()[-1][:200]}", False, 0
             w = guess["x0"].copy()
-            lam_g, lam_x, value = np.zeros(prob.ng), np.zeros(prob.nw), np.nan
+            lam_g, lam_x, value, g = np.zeros(prob.ng), np.zeros(prob.nw), np.nan, None
         solve_time = time.perf_counter() - t0
         finite = np.all(np.isfinite(w)) and np.all(np.isfinite(lam_g)) and np.all(np.isfinite(lam_x))
         if not finite:
@@ -939,7 +567,7 @@ class MPC:
         return Solution(
             success=success, status=status, iterations=iterations, solve_time=solve_time,
             u0=u0, value=value, x=w[prob.idx_x], u=w[prob.idx_u], kind=kind,
-            w=w, lam_g=lam_g, lam_x=lam_x, P=P, solver=solver)
+            w=w, lam_g=lam_g, lam_x=lam_x, P=P, solver=solver, g=g if finite else None)
 
     def shift(self, sol: Solution) -> Solution:
         """A warm start for the next closed-loop step: every stage moved one step forward.
@@ -960,7 +588,7 @@ class MPC:
         for idx in (prob.idx_gap, prob.idx_h):
             shift_stages(lam_g, idx)
         return dataclasses.replace(sol, w=w, lam_g=lam_g, lam_x=lam_x, x=w[prob.idx_x], u=w[prob.idx_u],
-                                   u0=np.clip(w[prob.idx_u[0]], self.ocp.u_lb, self.ocp.u_ub), _kkt=None)
+                                   u0=np.clip(w[prob.idx_u[0]], self.ocp.u_lb, self.ocp.u_ub), _kkt=None, g=None)
 
     def solve_batch(self, S: Any, theta: Any = None, actions: Any = None, p: Any = None,
                     warm_starts: Sequence[Solution | None] | None = None, workers: int = 1) -> list[Solution]:
@@ -1028,245 +656,227 @@ class MPC:
 
     # ---- sensitivities ---------------------------------------------------------------------
 
+    def transcription(self, kind: str) -> "_Transcription":
+        """The NLP of problem `kind` ("V" or "Q"): symbols w, g, f, P, index maps, bounds."""
+        return self._problems[kind]
+
+    def lagrangian_gradient(self, sol: Solution) -> np.ndarray:
+        """∇_P L at the solution, (nx + nu + n_theta + n_p,), laid out as P = [s, a, θ, p].
+
+        Its parts are ∂V/∂s (or ∂Q/∂s), ∂Q/∂a (zero for a V-solution), ∇θV (or ∇θQ) and the
+        derivative w.r.t. p. Zeros for a failed solve.
+        """
+        if not sol.success:
+            return np.zeros(sol.P.size)
+        prob = self._problems[sol.kind]
+        return np.asarray(prob.lagrangian_gradient(sol.w, sol.lam_g, sol.P)).ravel()
+
     def value_gradient(self, sol: Solution) -> np.ndarray:
         """∇θV (V-solution) or ∇θQ (Q-solution): ∇θ of the Lagrangian at the solution, (n_theta,).
 
         Returns zeros for a failed solve.
         """
-        grad_P = self._lagrangian_gradient_P(sol)
-        return grad_P[self._problems[sol.kind].theta_in_P]
+        return self.lagrangian_gradient(sol)[self._problems[sol.kind].theta_in_P]
 
     def value_state_gradient(self, sol: Solution) -> np.ndarray:
         """∂V/∂s or ∂Q/∂s, (nx,): the negated multiplier of x_0 = s. Zeros if the solve failed."""
-        return self._lagrangian_gradient_P(sol)[:self.nx]
+        return self.lagrangian_gradient(sol)[:self.nx]
 
     def value_action_gradient(self, sol: Solution) -> np.ndarray:
         """∂Q/∂a, (nu,), for a Q-solution (the negated multiplier of u_0 = a); zeros for V."""
-        return self._lagrangian_gradient_P(sol)[self.nx:self.nx + self.nu]
+        return self.lagrangian_gradient(sol)[self.nx:self.nx + self.nu]
 
-    def _lagrangian_gradient_P(self, sol: Solution) -> np.ndarray:
-        n_P = sol.P.size
-        if not sol.success:
-            return np.zeros(n_P)
-        prob = self._problems[sol.kind]
-        return np.asarray(prob.lagrangian_gradient(sol.w, sol.lam_g, sol.P)).ravel()
-
-    def _active_set(self, sol: Solution) -> _KKT:
-        """The active set of `sol` and its cleaned multipliers, cached on the solution.
+    def active_set(self, sol: Solution) -> ActiveSet:
+        """The active set of `sol` and the point its sensitivities use (cached on the solution).
 
         A bound of u or σ, or an inequality h - σ ≤ 0, is active when its multiplier exceeds
-        max(distance to the bound, active_set_tol); all other multipliers are set to zero.
+        max(distance to the bound, active_set_tol); all other multipliers are set to zero
+        (IPOPT leaves ~1e-10 on inactive ones). Stage-0 rows on fixed quantities only
+        (h_0(x_0) with x_0 = s) and their slacks are constants for the sensitivities.
+
+        At a loose solver tolerance an interior-point solution leaves a constraint near its
+        bound with multiplier·distance ≈ μ, and the rule can pick the wrong side. When some
+        multiplier and distance lie within AMBIGUITY_RATIO of each other, the solution is
+        polished: a Newton step on the KKT conditions of the guessed active set, then the
+        guess is corrected (primal-dual active-set iterations) until the point is primal
+        feasible with multipliers of the right sign (tolerance POLISH_TOL). A constraint
+        that is weakly active after polishing (multiplier and distance both ≤ POLISH_TOL)
+        counts as inactive: the derivative is then the one-sided one for perturbations that
+        move the solution off that bound.
         """
         if sol._kkt is not None:
             return sol._kkt
         prob = self._problems[sol.kind]
-        w, lam_g, lam_x = sol.w, sol.lam_g, sol.lam_x
-        tol = self.active_set_tol
-        ineq = ~prob.is_equality
-        keep_rows = prob.is_equality.copy()
-        if np.any(ineq):
-            g_val = np.asarray(prob.constraints(w, sol.P)[0]).ravel()
-            keep_rows |= ineq & (lam_g > np.maximum(prob.ubg - g_val, tol))
-            keep_rows |= ineq & (-lam_g > np.maximum(g_val - prob.lbg, tol))
-        lam_g_clean = np.where(keep_rows, lam_g, 0.0)
-        at_lower = -lam_x > np.maximum(w - prob.lbw, tol)
-        at_upper = lam_x > np.maximum(prob.ubw - w, tol)
-        sol._kkt = _KKT(free=~(at_lower | at_upper), keep_rows=keep_rows, lam_g_clean=lam_g_clean)
-        return sol._kkt
-
-    def kkt_system(self, sol: Solution) -> _KKT:
-        """The reduced KKT system at `sol` (cached on the solution), for inspection and baselines.
-
-        Active set as in `_active_set`. Variables at active bounds are removed (their
-        sensitivity is zero); equalities and active inequalities are kept:
-
-            K = [[H_FF, J_EFᵀ], [J_EF, 0]],   R = [∂²L/∂w_F∂θ ; ∂g_E/∂θ],
-            d(w_F, λ_E)/dθ = -K⁻¹ R.
-
-        K is sparse and symmetric. This is the textbook form, built from whole-NLP
-        derivatives (benchmarks compare against it); policy_jacobian and policy_vjp use the
-        equivalent stage-wise assembly of _StageKKT instead.
-        """
-        kkt = self._active_set(sol)
-        if kkt.matrix is not None:
-            return kkt
-        prob = self._problems[sol.kind]
-        H, J, H_theta, J_theta = (_to_scipy(m) for m in prob.kkt_blocks(sol.w, kkt.lam_g_clean, sol.P))
-        free_idx, row_idx = np.flatnonzero(kkt.free), np.flatnonzero(kkt.keep_rows)
-        H_FF = H[free_idx][:, free_idx]
-        J_EF = J[row_idx][:, free_idx]
-        kkt.matrix = sp.bmat([[H_FF, J_EF.T], [J_EF, None]], format="csc")
-        kkt.rhs_theta = sp.vstack([H_theta[free_idx], J_theta[row_idx]], format="csc")
-        position = np.full(prob.nw, -1)
-        position[free_idx] = np.arange(free_idx.size)
-        kkt.u0_rows = position[prob.idx_u[0]] if sol.kind == "V" else np.full(self.nu, -1)  # Q: u0 = a is fixed
+        g_val = sol.g if sol.g is not None else np.asarray(prob.constraints(sol.w, sol.P)[0]).ravel()
+        lower, upper, rows_lower, rows_upper, ambiguous = _classify(
+            prob, sol.w, sol.lam_x, g_val, sol.lam_g, self.active_set_tol)
+        fixed_active = np.zeros(prob.ng, bool)
+        fixed_active[prob.fixed_rows] = (rows_lower | rows_upper)[prob.fixed_rows]
+        kkt = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active)
+        if ambiguous:
+            polished = self._polish(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active)
+            if polished is None:  # re-solve tightly (IPOPT, warm) and polish from there
+                refined = self._solve_nlp(sol.kind, "ipopt", sol.P, sol, tol=REFINE_TOL)
+                if refined.success:
+                    g_ref = np.asarray(prob.constraints(refined.w, refined.P)[0]).ravel()
+                    classes = _classify(prob, refined.w, refined.lam_x, g_ref, refined.lam_g, self.active_set_tol)
+                    polished = self._polish(prob, refined, *classes[:4], fixed_active)
+            if polished is None:
+                kkt.degenerate = True  # no consistent active set found: best effort at the rule's guess
+            else:
+                kkt = polished
+        sol._kkt = kkt
         return kkt
 
-    def _full_factorization(self, sol: Solution) -> _KKT:
-        """Factorize the full masked KKT matrix of `sol` (stage-wise assembly) once."""
-        kkt = self._active_set(sol)
+    def _active_set_point(self, prob: "_Transcription", sol: Solution, lower: np.ndarray, upper: np.ndarray,
+                          rows_lower: np.ndarray, rows_upper: np.ndarray, fixed_active: np.ndarray,
+                          w: np.ndarray | None = None, lam_g: np.ndarray | None = None) -> ActiveSet:
+        """The ActiveSet of given bound/row classifications at (w, lam_g) (default: the solution's)."""
+        w = sol.w if w is None else w
+        lam_g = sol.lam_g if lam_g is None else lam_g
+        free = ~(lower | upper)
+        free[prob.fixed_slacks] = False
+        keep_rows = prob.is_equality | rows_lower | rows_upper
+        keep_rows[prob.fixed_rows] = False
+        lam_clean = np.where(keep_rows | fixed_active, lam_g, 0.0)
+        return ActiveSet(free=free, keep_rows=keep_rows, w=w, lam_g=lam_clean)
+
+    def _polish(self, prob: "_Transcription", sol: Solution, lower: np.ndarray, upper: np.ndarray,
+                rows_lower: np.ndarray, rows_upper: np.ndarray, fixed_active: np.ndarray) -> ActiveSet | None:
+        """Newton steps on the KKT conditions of a guessed active set, correcting the guess until
+        the new point is consistent (see active_set). None if no consistent set was found."""
+        stages = self._problems[sol.kind].stage_kkt(self.jit)
+        lower, upper, rows_lower, rows_upper = lower.copy(), upper.copy(), rows_lower.copy(), rows_upper.copy()
+        fixed_var = np.zeros(prob.nw, bool)
+        fixed_var[prob.fixed_slacks] = True
+        fixed_row = np.zeros(prob.ng, bool)
+        fixed_row[prob.fixed_rows] = True
+        ineq = ~prob.is_equality & ~fixed_row
+        for _ in range(POLISH_MAX_ITER):
+            guess = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active)
+            w = np.where(lower & ~fixed_var, prob.lbw, np.where(upper & ~fixed_var, prob.ubw, sol.w))
+            lam_g = guess.lam_g
+            g_val = np.asarray(prob.constraints(w, sol.P)[0]).ravel()
+            target = np.where(rows_upper, prob.ubg, prob.lbg)
+            residual = np.concatenate([
+                np.asarray(prob.stationarity(w, lam_g, sol.P)).ravel() * guess.free,
+                np.where(guess.keep_rows, g_val - target, 0.0)])
+            K = stages.matrix(stages.blocks(w, lam_g, sol.P), guess.mask)
+            step, _, _ = _solve_kkt(K, -residual, prob.nw)
+            w_new, lam_new = w + step[:prob.nw], lam_g + step[prob.nw:]
+            g_new = np.asarray(prob.constraints(w_new, sol.P)[0]).ravel()
+            lam_x = -np.asarray(prob.stationarity(w_new, lam_new, sol.P)).ravel() * ~guess.free
+            tol = POLISH_TOL
+            free = guess.free & ~fixed_var
+            leave_bound = (lower & (lam_x > tol)) | (upper & (lam_x < -tol))  # wrong-sign bound multiplier
+            hit_lower, hit_upper = free & (w_new < prob.lbw - tol), free & (w_new > prob.ubw + tol)
+            drop_row = ineq & ((rows_upper & (lam_new < -tol)) | (rows_lower & (lam_new > tol)))
+            rows_free = ineq & ~rows_lower & ~rows_upper
+            add_upper, add_lower = rows_free & (g_new > prob.ubg + tol), rows_free & (g_new < prob.lbg - tol)
+            if not (leave_bound.any() or hit_lower.any() or hit_upper.any() or drop_row.any()
+                    or add_upper.any() or add_lower.any()):
+                # weakly active after polishing: counts as inactive (see active_set)
+                weak_bound = ((lower & (w_new - prob.lbw <= tol)) | (upper & (prob.ubw - w_new <= tol))) \
+                    & (np.abs(lam_x) <= tol) & ~fixed_var
+                weak_row = ineq & (rows_lower | rows_upper) & (np.abs(lam_new) <= tol)
+                lower, upper = lower & ~weak_bound, upper & ~weak_bound
+                rows_lower, rows_upper = rows_lower & ~weak_row, rows_upper & ~weak_row
+                out = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active,
+                                             w=w_new, lam_g=lam_new)
+                out.polished = True
+                return out
+            lower, upper = (lower & ~leave_bound) | hit_lower, (upper & ~leave_bound) | hit_upper
+            rows_lower = (rows_lower & ~drop_row) | add_lower
+            rows_upper = (rows_upper & ~drop_row) | add_upper
+        return None
+
+    def _full_factorization(self, sol: Solution) -> ActiveSet:
+        """Factorize the full masked KKT matrix of `sol` (stage-wise assembly) once; a singular
+        matrix is regularized (and the solution marked degenerate)."""
+        kkt = self.active_set(sol)
         if not kkt.full_factorized:
-            stages = self._problems[sol.kind].stage_kkt(self.jit)
-            mask = np.concatenate([kkt.free, kkt.keep_rows]).astype(float)
-            K = stages.matrix(self._stage_blocks(sol), mask)
-            try:
-                kkt.full_lu = spla.splu(K, permc_spec="COLAMD")
-            except RuntimeError:  # singular KKT matrix (e.g. LICQ fails)
-                kkt.full_lu = None
+            prob = self._problems[sol.kind]
+            stages = prob.stage_kkt(self.jit)
+            kkt.matrix = stages.matrix(stages.blocks(kkt.w, kkt.lam_g, sol.P), kkt.mask)
+            kkt.full_lu, kkt.regularized = _factorize(kkt.matrix, prob.nw)
             kkt.full_factorized = True
         return kkt
 
-    def _stage_blocks(self, sol: Solution) -> tuple[np.ndarray, ...]:
-        kkt = self._active_set(sol)
-        if kkt.stage_blocks is None:
-            stages = self._problems[sol.kind].stage_kkt(self.jit)
-            kkt.stage_blocks = stages.blocks(sol.w, kkt.lam_g_clean, sol.P)
-        return kkt.stage_blocks
-
-    def _u0_adjoint(self, sol: Solution, v: np.ndarray) -> np.ndarray | None:
-        """y = K⁻¹ E v (full masked system) with E selecting the free u0 components, by one
-        sparse LU of the full matrix (cached on the solution); None if there is nothing to
-        solve (Q-solution, every u0 component at a bound, singular K)."""
-        if sol.kind == "Q":  # u0 = a does not move with θ
-            return None
-        kkt = self._active_set(sol)
-        rows = self._problems[sol.kind].idx_u[0]
+    def _policy_sensitivity(self, sol: Solution, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((Vᵀ∂π/∂θ)ᵀ (n_theta, m), (Vᵀ∂π/∂s)ᵀ (nx, m)) for V (nu, m), from one adjoint solve
+        y = K⁻¹ E V: the Riccati recursion (compiled when self.jit), else the sparse LU of the
+        full masked matrix, regularized if singular or ill-conditioned (counted as degenerate).
+        Zeros for failed solves, Q-solutions (u0 = a is fixed) and u0 at active bounds."""
+        m = V.shape[1]
+        zeros = (np.zeros((self.n_theta, m)), np.zeros((self.nx, m)))
+        if not sol.success or sol.kind == "Q":
+            return zeros
+        prob = self._problems[sol.kind]
+        kkt = self.active_set(sol)
+        rows = prob.idx_u[0]
         sel = kkt.free[rows]
         if not np.any(sel):
-            return None
-        kkt = self._full_factorization(sol)
-        if kkt.full_lu is None:
-            return None
-        rhs = np.zeros((kkt.full_lu.shape[0],) + v.shape[1:])
-        rhs[rows[sel]] = v[sel]
-        return kkt.full_lu.solve(rhs)
-
-    def _theta_adjoint(self, sol: Solution, y: np.ndarray) -> np.ndarray:
-        stages = self._problems[sol.kind].stage_kkt(self.jit)
-        return stages.theta_adjoint(sol.w, sol._kkt.lam_g_clean, sol.P, y)
-
-    def _riccati_sensitivity(self, sol: Solution, V: np.ndarray) -> np.ndarray | None:
-        """(n_theta, m) = (Vᵀ ∂π/∂θ)ᵀ by the stage-wise Riccati pipeline (V-problems; compiled
-        to C when self.jit), or None when it does not apply or meets a singular stage block
-        (then the sparse LU path runs)."""
-        if sol.kind == "Q" or not np.any(self._active_set(sol).free[self._problems["V"].idx_u[0]]):
-            return None
-        kkt = self._active_set(sol)
-        mask = np.concatenate([kkt.free, kkt.keep_rows]).astype(float)
-        fn = self._problems[sol.kind].stage_kkt(self.jit).compiled_sensitivity(V.shape[1])
-        out = np.asarray(fn(sol.w, kkt.lam_g_clean, sol.P, mask, V))
-        return out if np.all(np.isfinite(out)) else None
+            return zeros
+        stages = prob.stage_kkt(self.jit)
+        result = None
+        if not kkt.full_factorized:
+            fn = stages.compiled_sensitivity(m)
+            g_theta, g_s = (np.asarray(o) for o in fn(kkt.w, kkt.lam_g, sol.P, kkt.mask, V))
+            if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
+                result = g_theta, g_s
+        if result is None:  # a singular stage block: the sparse LU of the full matrix
+            kkt = self._full_factorization(sol)
+            rhs = np.zeros((kkt.matrix.shape[0], m))
+            rhs[rows[sel]] = V[sel]
+            y, ill = _refined_solve(kkt.matrix, kkt.full_lu, rhs, kkt.regularized)
+            kkt.degenerate = kkt.degenerate or ill
+            g_theta = -stages.theta_adjoint(kkt.w, kkt.lam_g, sol.P, y)
+            result = g_theta, y[prob.nw + prob.idx_s]
+        if kkt.degenerate and not kkt.counted:
+            self.degenerate_gradients += 1
+            kkt.counted = True
+        return result
 
     def policy_jacobian(self, sol: Solution) -> np.ndarray:
-        """∂π/∂θ = ∂u0*/∂θ, (nu, n_theta), by the implicit function theorem.
+        """∂π/∂θ = ∂u0*/∂θ, (nu, n_theta), by the implicit function theorem on the KKT system
+        at the active set of `active_set` (polished when ambiguous).
 
-        One factorization of the KKT matrix, nu adjoint solves (K is symmetric), then one
-        Jacobian-times-vector product of the KKT residual w.r.t. θ per input. An input
-        component at an active bound has a zero row. At weakly active constraints
-        (multiplier and distance both ~0) the solution map has a kink; the returned matrix is
-        the derivative for the active set chosen by the rule in `kkt_system` (a one-sided
-        derivative). A failed solve, a Q-solution (u0 = a is fixed) or a singular KKT
-        matrix give zeros.
+        nu adjoint solves with one factorization (K is symmetric), then one Jacobian-times-
+        vector product of the KKT residual w.r.t. θ per input. An input component at an
+        active bound has a zero row. At weakly active constraints the solution map has a
+        kink and the result is a one-sided derivative (see `active_set`). A failed solve or
+        a Q-solution (u0 = a is fixed) give zeros; a singular or ill-conditioned KKT matrix
+        gives a regularized solve, counted in `degenerate_gradients` and `sol.degenerate`.
         """
-        if not sol.success:
-            return np.zeros((self.nu, self.n_theta))
-        riccati = self._riccati_sensitivity(sol, np.eye(self.nu))
-        if riccati is not None:
-            return riccati.T
-        adjoint = self._u0_adjoint(sol, np.eye(self.nu))
-        if adjoint is None:
-            return np.zeros((self.nu, self.n_theta))
-        return -np.stack([self._theta_adjoint(sol, adjoint[:, i]) for i in range(self.nu)])
+        return self._policy_sensitivity(sol, np.eye(self.nu))[0].T
+
+    def policy_state_jacobian(self, sol: Solution) -> np.ndarray:
+        """∂π/∂s = ∂u0*/∂s, (nu, nx), by the same adjoint solves as `policy_jacobian`."""
+        return self._policy_sensitivity(sol, np.eye(self.nu))[1].T
 
     def policy_vjp(self, sol: Solution, v: Any) -> np.ndarray:
         """vᵀ ∂π/∂θ, (n_theta,), with one adjoint solve and no Jacobian. v: (nu,).
 
         Same conventions as `policy_jacobian` (zeros for failed solves).
         """
+        return self.policy_vjps(sol, v)[0]
+
+    def policy_vjps(self, sol: Solution, v: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(vᵀ ∂π/∂θ (n_theta,), vᵀ ∂π/∂s (nx,)) from one adjoint solve. v: (nu,)."""
         v = self._parse_vector(v, self.nu, "v")
-        if not sol.success:
-            return np.zeros(self.n_theta)
-        riccati = self._riccati_sensitivity(sol, v.reshape(-1, 1))
-        if riccati is not None:
-            return riccati.ravel()
-        adjoint = self._u0_adjoint(sol, v)
-        if adjoint is None:
-            return np.zeros(self.n_theta)
-        return -self._theta_adjoint(sol, adjoint)
-
-
-def _to_scipy(m: ca.DM) -> sp.csc_matrix:
-    """CasADi sparse DM -> scipy CSC matrix with the same pattern."""
-    sparsity = m.sparsity()
-    colind, row = sparsity.get_ccs()
-    return sp.csc_matrix((np.asarray(m.nonzeros()), row, colind), shape=m.shape)
-
-
-_WORKER_MPC: MPC | None = None
-
-
-def _worker_init(mpc: MPC) -> None:
-    global _WORKER_MPC
-    _WORKER_MPC = mpc
-
-
-def _worker_solve(job: tuple) -> Solution:
-    assert _WORKER_MPC is not None
-    return _WORKER_MPC.solve(*job)
+        g_theta, g_s = self._policy_sensitivity(sol, v.reshape(-1, 1))
+        return g_theta.ravel(), g_s.ravel()
 
 
 # --------------------------------------------------------------------------------------
-# torch layer
+# The torch layer
 # --------------------------------------------------------------------------------------
-
-import torch  # noqa: E402  (kept next to the code that needs it)
-
-
-class _PolicyFunction(torch.autograd.Function):
-    """a = π_θ(obs); backward: grad_θ = Σ_b policy_vjp(sol_b, grad_a_b)."""
-
-    @staticmethod
-    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, layer: "MPCLayer", warm_starts, p):
-        sols = layer._solve(obs, theta, None, warm_starts, p)
-        ctx.layer, ctx.sols = layer, sols
-        return torch.as_tensor(np.stack([s.u0 for s in sols]), dtype=torch.float64)
-
-    @staticmethod
-    def backward(ctx, grad_a: torch.Tensor):
-        mpc = ctx.layer.mpc
-        g = grad_a.detach().cpu().numpy()
-        t0 = time.perf_counter()
-        grad_theta = sum((mpc.policy_vjp(sol, g[i]) for i, sol in enumerate(ctx.sols)), np.zeros(mpc.n_theta))
-        ctx.layer.last_sensitivity_time = time.perf_counter() - t0
-        return torch.as_tensor(grad_theta, dtype=torch.float64), None, None, None, None
-
-
-class _ValueFunction(torch.autograd.Function):
-    """V_θ(obs) or Q_θ(obs, act); backward by the Lagrangian gradient w.r.t. θ, s and a."""
-
-    @staticmethod
-    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, act: torch.Tensor | None, layer: "MPCLayer",
-                warm_starts, p):
-        sols = layer._solve(obs, theta, act, warm_starts, p)
-        ctx.layer, ctx.sols, ctx.has_action = layer, sols, act is not None
-        return torch.as_tensor(np.array([s.value if s.success else 0.0 for s in sols]), dtype=torch.float64)
-
-    @staticmethod
-    def backward(ctx, grad_v: torch.Tensor):
-        mpc = ctx.layer.mpc
-        g = grad_v.detach().cpu().numpy()
-        grads_P = np.stack([g[i] * mpc._lagrangian_gradient_P(sol) for i, sol in enumerate(ctx.sols)])
-        theta_slice = mpc._problems["V"].theta_in_P
-        grad_theta = torch.as_tensor(grads_P[:, theta_slice].sum(axis=0), dtype=torch.float64)
-        grad_obs = torch.as_tensor(grads_P[:, :mpc.nx], dtype=torch.float64)
-        grad_act = torch.as_tensor(grads_P[:, mpc.nx:mpc.nx + mpc.nu], dtype=torch.float64) if ctx.has_action else None
-        return grad_theta, grad_obs, grad_act, None, None, None
 
 
 class MPCLayer(torch.nn.Module):
     """The MPC as a torch module (float64). `layer.theta` is an nn.Parameter (n_theta,).
 
-        a = layer(obs)                (B, nx) -> (B, nu); backward via policy_vjp
+        a = layer(obs)                (B, nx) -> (B, nu); backward via policy_vjps (θ and obs)
         q = layer.q_value(obs, act)   (B,);  backward via ∇θQ, ∂Q/∂s, ∂Q/∂a
         v = layer.value(obs)          (B,);  backward via ∇θV, ∂V/∂s
 
@@ -1274,7 +884,9 @@ class MPCLayer(torch.nn.Module):
     a transformed or target parameter; gradients flow into it), `warm_starts` (list of
     Solutions) and `p`. After a call, `last_solutions` holds the Solutions and `n_failed`
     counts the failed solves: their actions are clipped fallbacks, their values 0, and
-    their gradients zero. `workers` > 1 spreads batch solves over processes.
+    their gradients zero. After a policy backward, `n_degenerate` counts the gradients
+    whose KKT system was singular or ill-conditioned (regularized best effort, see
+    MPC.active_set). `workers` > 1 spreads batch solves over processes.
     """
 
     def __init__(self, mpc: MPC, workers: int = 1) -> None:
@@ -1283,6 +895,7 @@ class MPCLayer(torch.nn.Module):
         self.theta = torch.nn.Parameter(torch.as_tensor(mpc.theta, dtype=torch.float64))
         self.last_solutions: list[Solution] = []
         self.n_failed = 0
+        self.n_degenerate = 0  # degenerate policy gradients (singular/ill-conditioned KKT) in the last backward
         self.last_solve_time = 0.0
         self.last_sensitivity_time = 0.0
 
@@ -1318,3 +931,659 @@ class MPCLayer(torch.nn.Module):
         obs, single = self._batch(obs)
         v = _ValueFunction.apply(self.theta if theta is None else theta, obs, None, self, warm_starts, p)
         return v[0] if single else v
+
+
+# --------------------------------------------------------------------------------------
+# Internals: symbols, the NLP transcription and the stage-wise KKT system
+# --------------------------------------------------------------------------------------
+
+
+def _as_column(expr: Any, name: str) -> ca.SX:
+    """Return expr as an SX column vector or raise naming `name`."""
+    if expr is None:
+        return ca.SX(0, 1)
+    expr = ca.SX(expr)
+    if expr.size2() != 1 and expr.size1() == 1:
+        expr = expr.T
+    if expr.size2() != 1:
+        raise ValueError(f"{name} must be a vector expression, got shape {expr.shape}")
+    return expr
+
+
+def _check_symbolic(sym: ca.SX, name: str) -> None:
+    if not isinstance(sym, ca.SX) or not sym.is_valid_input():
+        raise TypeError(f"{name} must be a purely symbolic casadi.SX (from ca.SX.sym)")
+
+
+def _row_major(sym: ca.SX) -> ca.SX:
+    """Entries of a symbolic matrix as a column, in numpy's (row-major) order."""
+    return ca.vec(sym.T)
+
+
+def _entry_names(name: str, shape: tuple[int, int]) -> list[str]:
+    """Names of the scalar entries of a parameter: b -> b_0, b_1; A -> A_0_0, A_0_1, ..."""
+    rows, cols = shape
+    if cols == 1:
+        return [f"{name}_{i}" for i in range(rows)]
+    return [f"{name}_{i}_{j}" for i in range(rows) for j in range(cols)]
+
+
+class _Transcription:
+    """Multiple-shooting NLP of one problem kind, variables and constraints in stage order.
+
+    Stage k < N has variables [x_k, u_k, σ_k] and constraints [gap_k, (x_0 - s), (u_0 - a), h_k - σ_k];
+    stage N has [x_N, σ_N] and [h^f - σ_N]. This is the order fatrop needs.
+    """
+
+    def __init__(self, ocp: ParametricOCP, with_action: bool) -> None:
+        nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
+        s, a = ca.SX.sym("s", nx), ca.SX.sym("a", nu)
+        self.P = ca.vertcat(s, a, ocp.theta_flat, ocp.p_flat)
+        stage_fn = ca.Function("stage", [ocp.x, ocp.u, ocp.theta_flat, ocp.p_flat],
+                               [ocp.dynamics, ocp.stage_cost, ocp.h])
+        term_fn = ca.Function("terminal", [ocp.x, ocp.theta_flat, ocp.p_flat], [ocp.terminal_cost, ocp.h_terminal])
+
+        xs = [ca.SX.sym(f"x_{k}", nx) for k in range(N + 1)]
+        us = [ca.SX.sym(f"u_{k}", nu) for k in range(N)]
+        sig = [ca.SX.sym(f"sigma_{k}", nh) for k in range(N)]
+        sigN = ca.SX.sym("sigma_N", nhf)
+
+        w, lbw, ubw, g, lbg, ubg = [], [], [], [], [], []
+        self.idx_x, self.idx_u, self.idx_sig = [], [], []
+        self.idx_gap, self.idx_h = [], []
+        self.idx_s = self.idx_a = np.zeros(0, int)
+        stage_nx, stage_nu, stage_ng = [], [], []
+        nw = ng = 0
+        objective = ocp.cost_offset
+        th, pp = ocp.theta_flat, ocp.p_flat
+
+        def add_var(v: ca.SX, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+            nonlocal nw
+            w.append(v), lbw.append(lb), ubw.append(ub)
+            nw += v.numel()
+            return np.arange(nw - v.numel(), nw)
+
+        def add_con(c: ca.SX, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+            nonlocal ng
+            g.append(c), lbg.append(lb), ubg.append(ub)
+            ng += c.numel()
+            return np.arange(ng - c.numel(), ng)
+
+        for k in range(N):
+            self.idx_x.append(add_var(xs[k], np.full(nx, -np.inf), np.full(nx, np.inf)))
+            u_lb, u_ub = (np.full(nu, -np.inf), np.full(nu, np.inf)) if (with_action and k == 0) else (ocp.u_lb, ocp.u_ub)
+            self.idx_u.append(add_var(us[k], u_lb, u_ub))
+            self.idx_sig.append(add_var(sig[k], np.zeros(nh), np.full(nh, np.inf)))
+            f_k, l_k, h_k = stage_fn(xs[k], us[k], th, pp)
+            self.idx_gap.append(add_con(xs[k + 1] - f_k, np.zeros(nx), np.zeros(nx)))
+            ng_gap = ng
+            if k == 0:
+                self.idx_s = add_con(xs[0] - s, np.zeros(nx), np.zeros(nx))
+                if with_action:
+                    self.idx_a = add_con(us[0] - a, np.zeros(nu), np.zeros(nu))
+            self.idx_h.append(add_con(h_k - sig[k], np.full(nh, -np.inf), np.zeros(nh)))
+            stage_nx.append(nx), stage_nu.append(nu + nh), stage_ng.append(ng - ng_gap)
+            objective += ocp.gamma**k * (l_k + ocp.slack_penalty(sig[k]))
+        self.idx_x.append(add_var(xs[N], np.full(nx, -np.inf), np.full(nx, np.inf)))
+        self.idx_sigN = add_var(sigN, np.zeros(nhf), np.full(nhf, np.inf))
+        vf, hf = term_fn(xs[N], th, pp)
+        ng_before = ng
+        self.idx_hN = add_con(hf - sigN, np.full(nhf, -np.inf), np.zeros(nhf))
+        stage_nx.append(nx), stage_nu.append(nhf), stage_ng.append(ng - ng_before)
+        objective += ocp.gamma**N * (vf + ocp.slack_penalty(sigN, terminal=True))
+
+        self.idx_x, self.idx_u = np.array(self.idx_x), np.array(self.idx_u)
+        self.idx_sig = np.array(self.idx_sig).reshape(N, nh)
+        self.idx_gap, self.idx_h = np.array(self.idx_gap), np.array(self.idx_h).reshape(N, nh)
+        self.w, self.g, self.f = ca.vertcat(*w), ca.vertcat(*g), objective
+        self.lbw, self.ubw = np.concatenate(lbw), np.concatenate(ubw)
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.is_equality = self.lbg == self.ubg
+        self.stage_structure = dict(N=N, nx=stage_nx, nu=stage_nu, ng=stage_ng)
+        self.nw, self.ng = nw, ng
+        self.with_action = with_action
+
+        # Sensitivity building blocks, one CasADi Function each, built once.
+        lam_g = ca.SX.sym("lam_g", ng)
+        lagrangian = self.f + ca.dot(lam_g, self.g)
+        self.lam_g_sym = lam_g
+        self.lagrangian_gradient = ca.Function(
+            "lagrangian_gradient_P", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.P)])
+        self.stationarity = ca.Function(  # ∇_w L without the bound multipliers
+            "lagrangian_gradient_w", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.w)])
+        self.constraints = ca.Function("constraints", [self.w, self.P], [self.g, self.f])
+        self.theta_in_P = slice(nx + nu, nx + nu + ocp.theta_flat.numel())
+        self.ocp = ocp
+        self._stage_kkt: dict[Any, _StageKKT] = {}
+
+        # Stage-0 rows h_0(x_0, u_0) - σ_0 ≤ 0 that act on fixed quantities only (x_0 = s, and
+        # u_0 = a in the Q-problem): with their slacks they are constants for the sensitivities,
+        # and keeping them next to x_0 = s would make the KKT matrix singular.
+        depends_on_u = np.zeros(nh, bool)
+        if nh and not with_action:
+            depends_on_u[np.unique(np.asarray(ca.jacobian(ocp.h, ocp.u).sparsity().get_triplet()[0], int))] = True
+        self.fixed_rows = np.asarray(self.idx_h[0][~depends_on_u], int) if N else np.zeros(0, int)
+        self.fixed_slacks = np.asarray(self.idx_sig[0][~depends_on_u], int) if N else np.zeros(0, int)
+
+    def stage_kkt(self, jit: bool = False) -> "_StageKKT":
+        """The per-stage KKT assembly of this transcription (built on first use)."""
+        if jit not in self._stage_kkt:
+            self._stage_kkt[jit] = _StageKKT(self.ocp, self, jit)
+        return self._stage_kkt[jit]
+
+
+def _nonzeros(m: ca.SX) -> ca.SX:
+    """The structural nonzeros of m (CCS order) as a dense column."""
+    return ca.vertcat(*m.nonzeros()) if m.nnz() else ca.SX(0, 1)
+
+
+class _StageKKT:
+    """The full KKT matrix of a _Transcription, assembled from per-stage blocks.
+
+    Unknowns are [w, λ] in the transcription's order. The Lagrangian is a sum of stage terms
+    (stage k: variables z_k = [x_k, u_k, σ_k], constraints [gap_k, h_k]; x_{k+1} enters gap_k
+    linearly), so its Hessian is block diagonal and each constraint block touches one stage:
+    one mapped Function evaluates all stage blocks, optionally as compiled C code. The pattern
+    is fixed; the active set enters by masking: a variable at an active bound gets an identity
+    row and column, a dropped inequality row a −identity one. Its solution equals that of
+    the textbook reduced system (free variables, kept rows), whose masked unknowns are zero.
+    The θ-derivative of the KKT residual is never formed: vᵀ(∂KKT/∂θ) is one adjoint
+    evaluation per stage (Jacobian-times-vector).
+    """
+
+    def __init__(self, ocp: ParametricOCP, prob: _Transcription, jit: bool) -> None:
+        nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
+        th, pp = ocp.theta_flat, ocp.p_flat
+        sig, sigN = ca.SX.sym("sigma", nh), ca.SX.sym("sigma_N", nhf)
+        lam, lamN = ca.SX.sym("lam", nx + nh), ca.SX.sym("lam_N", nhf)
+        c = ca.SX.sym("discount")
+        z, zN = ca.vertcat(ocp.x, ocp.u, sig), ca.vertcat(ocp.x, sigN)
+        cons = ca.vertcat(-ocp.dynamics, ocp.h - sig)  # gap_k = x_{k+1} - f: its z-dependent part
+        consN = ocp.h_terminal - sigN
+        lag = c * (ocp.stage_cost + ocp.slack_penalty(sig)) + ca.dot(lam, cons)
+        lagN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True)) + ca.dot(lamN, consN)
+        H, J = ca.hessian(lag, z)[0], ca.jacobian(cons, z)
+        HN, JN = ca.hessian(lagN, zN)[0], ca.jacobian(consN, zN)
+        dz, dlam = ca.SX.sym("dz", z.numel()), ca.SX.sym("dlam", nx + nh)
+        dzN, dlamN = ca.SX.sym("dz_N", zN.numel()), ca.SX.sym("dlam_N", nhf)
+        adj = ca.gradient(ca.dot(dz, ca.gradient(lag, z)) + ca.dot(dlam, cons), th)
+        adjN = ca.gradient(ca.dot(dzN, ca.gradient(lagN, zN)) + ca.dot(dlamN, consN), th)
+
+        self._sym = dict(z=z, zN=zN, lam=lam, lamN=lamN, th=th, pp=pp, c=c, H=H, J=J, HN=HN, JN=JN,
+                         lag=lag, lagN=lagN, cons=cons, consN=consN)
+        self._jit, self._pipelines = jit, {}
+        stage = _stage_function("stage_kkt", [z, lam, th, pp, c], [_nonzeros(H), _nonzeros(J)], jit)
+        terminal = _stage_function("terminal_kkt", [zN, lamN, th, pp, c], [_nonzeros(HN), _nonzeros(JN)], jit)
+        stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
+        terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
+        self.stage_map = stage.map(N)
+        self.stage_adj, self._adjoint_maps = stage_adj, {}  # maps over N·m stage-columns, by m
+        self.terminal, self.terminal_adj = terminal, terminal_adj
+        self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
+        self.discountN = ocp.gamma**N
+        self.theta_in_P, self.p_in_P = prob.theta_in_P, slice(prob.theta_in_P.stop, None)
+        self._n_P = prob.P.numel()
+
+        nw, ng = prob.nw, prob.ng
+        self.nw, self.n = nw, nw + ng
+        # Stage-wise index maps: columns are stages.
+        self.var_idx = np.concatenate([prob.idx_x[:N], prob.idx_u, prob.idx_sig], axis=1).T  # (nz, N)
+        self.con_idx = np.concatenate([prob.idx_gap, prob.idx_h], axis=1).T  # (nx + nh, N)
+        self.varN_idx = np.concatenate([prob.idx_x[N], prob.idx_sigN])
+        self.conN_idx = np.asarray(prob.idx_hN)
+
+        rows, cols, src = [], [], []  # entries of K: row, column, position in the value vector
+        offset = 0
+
+        def add_block(sparsity: ca.Sparsity, row_map: np.ndarray, col_map: np.ndarray, transpose: bool) -> None:
+            """Entries of a stage block: local (i, j) -> (row_map[i, k], col_map[j, k]), value per stage."""
+            nonlocal offset
+            i, j = (np.asarray(a, int) for a in sparsity.get_triplet())
+            nnz = i.size
+            stages = row_map.shape[1]
+            r = row_map[i].T.ravel()  # stage-major: k * nnz + entry
+            cl = col_map[j].T.ravel()
+            s = offset + np.arange(nnz * stages)
+            rows.append(r), cols.append(cl), src.append(s)
+            if transpose:
+                rows.append(cl), cols.append(r), src.append(s)
+            offset += nnz * stages
+
+        self.nz, self.nr, self.nh, self.nzN, self.nhf = z.numel(), nu + nh, nh, zN.numel(), nhf
+        self.H_ij, self.HN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, HN))
+        self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
+        add_block(H.sparsity(), self.var_idx, self.var_idx, False)
+        add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
+        add_block(HN.sparsity(), self.varN_idx[:, None], self.varN_idx[:, None], False)
+        add_block(JN.sparsity(), nw + self.conN_idx[:, None], self.varN_idx[:, None], True)
+        # Constant unit entries: gap_k w.r.t. x_{k+1}, x_0 - s, u_0 - a.
+        unit_rows = [nw + prob.idx_gap.ravel(), nw + np.asarray(prob.idx_s), nw + np.asarray(prob.idx_a, int)]
+        unit_cols = [prob.idx_x[1:].ravel(), prob.idx_x[0], prob.idx_u[0][:len(prob.idx_a)]]
+        unit_r, unit_c = np.concatenate(unit_rows), np.concatenate(unit_cols)
+        rows += [unit_r, unit_c]
+        cols += [unit_c, unit_r]
+        src += [np.full(unit_r.size, -1)] * 2
+        entry_rows, entry_cols, entry_src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
+        self.entry_rows, self.entry_cols = entry_rows, entry_cols
+        self.entry_src = np.where(entry_src < 0, offset, entry_src)  # value vector ends with a 1
+        diag = np.arange(self.n)
+        keys = np.concatenate([entry_cols * self.n + entry_rows, diag * self.n + diag])
+        unique, self.slot = np.unique(keys, return_inverse=True)
+        self.indices = (unique % self.n).astype(np.int32)
+        self.indptr = np.searchsorted(unique // self.n, np.arange(self.n + 1)).astype(np.int32)
+        self.diag_sign = np.concatenate([np.ones(nw), -np.ones(ng)])
+
+    def hessian_function(self, upper: bool) -> ca.Function:
+        """Hessian of the Lagrangian lam_f·f + lam_gᵀg w.r.t. w from the (compiled) stage blocks,
+        as nlpsol's `hess_lag` option wants it: (x, p, lam_f, lam_g) -> H (upper triangle if
+        `upper`, as IPOPT takes it; else the full symmetric matrix)."""
+        nz, N, nw = self.nz, self.var_idx.shape[1], self.nw
+        x, p = ca.MX.sym("x", nw), ca.MX.sym("p", self._n_P)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n - nw)
+        th, pp = p[self.theta_in_P.start:self.theta_in_P.stop], p[self.p_in_P.start:]
+        Z = ca.reshape(x[self.var_idx.ravel(order="F").tolist()], nz, N)
+        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], self.con_idx.shape[0], N)
+        Hv, _ = self.stage_map(Z, LAM, th, pp, lam_f * ca.DM(self.discount))
+        HNv, _ = self.terminal(x[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()], th, pp,
+                               lam_f * self.discountN)
+        values = ca.vertcat(ca.vec(Hv), HNv)
+        hi, hj = self.H_ij
+        rows = np.concatenate([self.var_idx[hi].T.ravel(), self.varN_idx[self.HN_ij[0]]])
+        cols = np.concatenate([self.var_idx[hj].T.ravel(), self.varN_idx[self.HN_ij[1]]])
+        keep = np.flatnonzero(rows <= cols) if upper else np.arange(rows.size)
+        order = keep[np.lexsort((rows[keep], cols[keep]))]  # column-major (CCS) order
+        sparsity = ca.Sparsity.triplet(nw, nw, rows[order].tolist(), cols[order].tolist())
+        H = ca.MX(sparsity, values[order.tolist()])
+        return ca.Function("stagewise_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"])
+
+    def _riccati_steps(self) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
+        """(backward step, terminal step, stage and terminal θ-adjoints) of the Riccati recursion.
+
+        The backward step evaluates the masked stage blocks and eliminates the stage: inputs
+        (z_k, λ_k, θ, p, c_k, mask_z, mask_c, P_{k+1}), outputs (P_k, G_k⁻¹F_k, G_k⁻¹, F_k, [A_k B_k]).
+        Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers of h_k) and the
+        dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ], [D, E]]
+        (E: -1 on dropped rows), F_k = [H_ρx + BᵀP_{k+1}A; C] and P_k = H_xx + AᵀP_{k+1}A - F_kᵀG_k⁻¹F_k
+        (the Schur complement). ca.solve factorizes G_k symbolically (QR): a singular G_k
+        gives non-finite numbers, which the caller detects.
+        """
+        s = self._sym
+        nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
+        mz, mc = ca.SX.sym("mask_z", nz), ca.SX.sym("mask_c", nx + nh)
+        P_next = ca.SX.sym("P_next", nx, nx)
+        Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
+        Jm = ca.densify(s["J"]) * (mc @ mz.T)
+        AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
+        Hh = Hm + AB.T @ P_next @ AB
+        G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
+        F = ca.vertcat(Hh[nx:, :nx], C)
+        GF, Ginv = ca.solve(G, F), ca.solve(G, ca.SX.eye(nr + nh))
+        P = Hh[:nx, :nx] - F.T @ GF
+        backward = ca.Function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
+                               [0.5 * (P + P.T), GF, Ginv, F, AB])
+        mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
+        HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
+        JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
+        GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
+        FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
+        GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
+        PN = HNm[:nx, :nx] - FN.T @ GFN
+        terminal = ca.Function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
+                               [0.5 * (PN + PN.T), GFN])
+        if self._jit:
+            backward, terminal = (_stage_function(f.name(), f.sx_in(), f.call(f.sx_in()), True)
+                                  for f in (backward, terminal))
+        return backward, terminal, self.stage_adj, self.terminal_adj
+
+    def compiled_sensitivity(self, m: int) -> ca.Function:
+        """One Function for the policy VJPs of V-problems: (w, lam_g, P, mask, V (nu × m)) ->
+        ((Vᵀ∂u0/∂θ)ᵀ (n_theta × m), (Vᵀ∂u0/∂s)ᵀ (nx × m)), from the adjoint y = K⁻¹ E V by the
+        Riccati recursion, then -yᵀ∂F/∂θ (Jacobian-times-vector per stage) and yᵀ∂F/∂s."""
+        if m in self._pipelines:
+            return self._pipelines[m]
+        if "steps" not in self._pipelines:
+            self._pipelines["steps"] = self._riccati_steps()
+        backward, terminal, adjoint, adjointN = self._pipelines["steps"]
+        nx, nr, nh, nz, N, nw = self.idx_x.shape[1], self.nr, self.nh, self.nz, self.var_idx.shape[1], self.nw
+        n_rho, nu = nr + nh, self.idx_u0.size
+        w, lam_g, P = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P)
+        mask, V = ca.MX.sym("mask", self.n), ca.MX.sym("V", nu, m)
+        th, pp = P[self.theta_in_P.start:self.theta_in_P.stop], P[self.p_in_P.start:]
+        var_f, con_f = self.var_idx.ravel(order="F").tolist(), (self.nw + self.con_idx).ravel(order="F").tolist()
+        Z = ca.reshape(w[var_f], nz, N)
+        LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], nx + nh, N)
+        MZ, MC = ca.reshape(mask[var_f], nz, N), ca.reshape(mask[con_f], nx + nh, N)
+        zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
+        mzN, mcN = mask[self.varN_idx.tolist()], mask[(self.nw + self.conN_idx).tolist()]
+        disc = ca.DM(self.discount)
+        PN, GFN = terminal(zN, lamN, th, pp, self.discountN, mzN, mcN)
+        # Backward recursion, unrolled (CasADi's mapaccum costs tens of µs per step here).
+        P_next, steps = PN, [None] * N
+        for k in range(N - 1, -1, -1):
+            steps[k] = backward(Z[:, k], LAM[:, k], th, pp, disc[0, k], MZ[:, k], MC[:, k], P_next)
+            P_next = steps[k][0]
+        x, P_k, GF_k, Ginv_k = ca.SX.sym("x", nx, m), ca.SX.sym("P", nx, nx), ca.SX.sym("GF", n_rho, nx), \
+            ca.SX.sym("Ginv", n_rho, n_rho)
+        F_k, AB_k, b_k = ca.SX.sym("F", n_rho, nx), ca.SX.sym("AB", nx, nz), ca.SX.sym("b", n_rho, m)
+        rho = Ginv_k @ b_k - GF_k @ x
+        first = _stage_function("riccati_first", [F_k, Ginv_k, b_k], [Ginv_k @ b_k, -F_k.T @ (Ginv_k @ b_k)],
+                                self._jit)
+        rho_prev = ca.SX.sym("rho_prev", n_rho, m)
+        x_next = AB_k @ ca.vertcat(x, rho_prev[:nr, :])  # x_k from stage k-1
+        step = _stage_function("riccati_forward", [x, rho_prev, AB_k, P_k, GF_k],
+                               [x_next, -P_k @ x_next, -GF_k @ x_next], self._jit)
+        b0 = ca.vertcat(V * (mask[self.idx_u0.tolist()] @ ca.DM.ones(1, m)), ca.MX(n_rho - nu, m))
+        rho0, lam0 = first(steps[0][3], steps[0][2], b0)  # x_0 = 0: the initial state is fixed
+        X, LAMs, RHO = [ca.MX(nx, m)], [lam0], [rho0]
+        for k in range(1, N):
+            x_k, lam_k, rho_k = step(X[-1], RHO[-1], steps[k - 1][4], steps[k][0], steps[k][1])
+            X.append(x_k), LAMs.append(lam_k), RHO.append(rho_k)
+        xN = steps[N - 1][4] @ ca.vertcat(X[-1], RHO[-1][:nr, :])
+        X, RHO = ca.horzcat(*X), ca.horzcat(*RHO)
+        LAM_next = ca.horzcat(*LAMs[1:], -PN @ xN)  # multiplier of gap_k is λ_{k+1}
+        rhoN = -GFN @ xN
+        rep = [k for k in range(N) for _ in range(m)]
+        adj = adjoint.map(N * m)(
+            Z[:, rep], LAM[:, rep], th, pp, disc[:, rep], ca.vertcat(X, RHO[:nr, :]),
+            ca.vertcat(LAM_next, RHO[nr:, :]))
+        grad = ca.horzcat(*[ca.sum2(adj[:, [k * m + j for k in range(N)]]) for j in range(m)])
+        gradN = ca.horzcat(*[adjointN(zN, lamN, th, pp, self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
+                                      rhoN[self.nzN - nx:, j]) for j in range(m)])
+        # -yᵀ∂F/∂θ, and the multiplier of x_0 = s, which is yᵀ∂F/∂s (x_0 - s = 0 is the only row with s)
+        fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [-(grad + gradN), lam0])
+        self._pipelines[m] = fn
+        return fn
+
+    def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return P[self.theta_in_P], P[self.p_in_P]
+
+    def blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
+        th, pp = self._split_P(P)
+        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount)
+        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN)
+        return np.asarray(Hv), np.asarray(Jv), np.asarray(HNv).ravel(), np.asarray(JNv).ravel()
+
+    def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
+        """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
+        Hv, Jv, HNv, JNv = blocks
+        values = np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
+        entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
+        data = np.bincount(self.slot, weights=np.concatenate([entries, self.diag_sign * (1.0 - mask)]),
+                           minlength=self.indices.size)
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), one
+        mapped call over the stages and columns."""
+        th, pp = self._split_P(P)
+        N, m = self.var_idx.shape[1], Y.shape[1]
+        if m not in self._adjoint_maps:
+            self._adjoint_maps[m] = self.stage_adj.map(N * m)
+        Y_w, Y_l = Y[:self.nw], Y[self.nw:]
+        out = self._adjoint_maps[m](
+            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)), th, pp,
+            np.tile(self.discount, (1, m)), np.hstack([Y_w[self.var_idx, j] for j in range(m)]),
+            np.hstack([Y_l[self.con_idx, j] for j in range(m)]))
+        grad = np.asarray(out).reshape(-1, m, N).sum(axis=2)
+        for j in range(m):
+            grad[:, j] += np.asarray(self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN,
+                                                       Y_w[self.varN_idx, j], Y_l[self.conN_idx, j])).ravel()
+        return grad
+
+
+# --------------------------------------------------------------------------------------
+# Internals: compiled per-stage Functions and their disk cache
+# --------------------------------------------------------------------------------------
+
+
+JIT_FLAGS = ["-O1"]  # C compiler flags of the compiled per-stage Functions (-O2: 5x the compile time, no faster)
+CACHE_DIR_ENV = "MPC_RL_CACHE_DIR"  # environment variable that overrides the cache folder, see cache_dir()
+_COMPILE_STATS = {"compiled": 0, "loaded": 0, "compile_seconds": 0.0}  # this process, see compile_stats()
+_COMPILER_ID: dict[str, str] = {}  # compiler path -> its identity in cache keys (path, `--version`)
+_NO_COMPILER_WARNED = False  # the "no C compiler" warning is given once per process
+
+
+def cache_dir() -> str:
+    """Folder of the compiled per-stage Functions: $MPC_RL_CACHE_DIR if set, else
+    $XDG_CACHE_HOME/mpc-rl, else ~/.cache/mpc-rl. Each entry is a shared library named by a
+    hash of its C source, compiler, flags and CasADi version (a changed problem gets a new
+    entry, an unchanged one is reused by every process); delete the folder to clear it."""
+    path = os.environ.get(CACHE_DIR_ENV)
+    if not path:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = os.path.join(base, "mpc-rl")
+    return path
+
+
+def c_compiler() -> str | None:
+    """The C compiler of the compiled Functions: $CC, else cc, gcc or clang on PATH; None if none."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        found = shutil.which(name) if name else None
+        if found:
+            return found
+    return None
+
+
+def compile_stats() -> dict:
+    """Compiled Functions of this process: {"compiled": C compilations run, "loaded": taken
+    from the disk cache, "compile_seconds": time spent compiling}."""
+    return dict(_COMPILE_STATS)
+
+
+def _resolve_jit(jit: bool | None) -> bool:
+    """MPC's jit option as a bool: None compiles if a C compiler exists (else one warning)."""
+    if jit is None:
+        if c_compiler() is None:
+            _warn_no_compiler()
+            return False
+        return True
+    return bool(jit)
+
+
+def _warn_no_compiler() -> None:
+    global _NO_COMPILER_WARNED
+    if not _NO_COMPILER_WARNED:
+        _NO_COMPILER_WARNED = True
+        warnings.warn("mpc_core: no C compiler found ($CC, cc, gcc or clang): the per-stage Functions run in "
+                      "CasADi's virtual machine, and sensitivities and solves are several times slower. Install "
+                      "a C compiler, or pass MPC(..., jit=False) to silence this warning.", RuntimeWarning,
+                      stacklevel=4)
+
+
+def _cache_entry(fn: ca.Function, compiler: str) -> tuple[str, str]:
+    """(path of fn's library in cache_dir(), fn's generated C source)."""
+    gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    gen.add(fn)
+    source = gen.dump()
+    if compiler not in _COMPILER_ID:
+        try:
+            version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
+        except (OSError, subprocess.SubprocessError):
+            version = ""
+        _COMPILER_ID[compiler] = os.path.realpath(compiler) + "\n" + (version.splitlines() or [""])[0]
+    key = hashlib.sha256("\0".join([source, _COMPILER_ID[compiler], " ".join(JIT_FLAGS), ca.__version__,
+                                    platform.machine()]).encode()).hexdigest()[:32]
+    return os.path.join(cache_dir(), f"{fn.name()}_{key}.so"), source
+
+
+def _compiled_function(fn: ca.Function, compiler: str) -> ca.Function:
+    """fn as C code compiled to a shared library in cache_dir(), reused by later processes.
+
+    Content-addressed: the key hashes the generated C source, the compiler, JIT_FLAGS and
+    the CasADi version. The library is written under a temporary name and renamed, so
+    concurrent processes never load a half-written file (at worst both compile it)."""
+    name = fn.name()
+    path, source = _cache_entry(fn, compiler)
+    folder = os.path.dirname(path)
+    if os.path.exists(path):
+        try:
+            loaded = ca.external(name, path)
+            _COMPILE_STATS["loaded"] += 1
+            return loaded
+        except RuntimeError:  # unloadable (e.g. damaged) entry: compile it again
+            if os.path.exists(path):
+                os.remove(path)
+    os.makedirs(folder, exist_ok=True)
+    t0 = time.perf_counter()
+    fd, c_file = tempfile.mkstemp(suffix=".c", prefix="." + os.path.basename(path)[:-3] + "_", dir=folder)
+    so_file = c_file[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(source)
+        result = subprocess.run([compiler, *JIT_FLAGS, "-fPIC", "-shared", c_file, "-o", so_file, "-lm"],
+                                capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(f"{os.path.basename(compiler)} failed: {result.stderr.strip()[:300]}")
+        os.replace(so_file, path)  # atomic: other processes see the whole library or none
+    finally:
+        for leftover in (c_file, so_file):
+            if os.path.exists(leftover):
+                os.remove(leftover)
+    _COMPILE_STATS["compiled"] += 1
+    _COMPILE_STATS["compile_seconds"] += time.perf_counter() - t0
+    return ca.external(name, path)
+
+
+def _stage_function(name: str, inputs: list, outputs: list, jit: bool) -> ca.Function:
+    """A per-stage Function; with jit, compiled C code from the disk cache (compiled on first
+    use, see cache_dir) when a C compiler exists, else CasADi's VM with one warning per process."""
+    fn = ca.Function(name, inputs, outputs, {"cse": True})  # common subexpressions eliminated once
+    if not jit:
+        return fn
+    compiler = c_compiler()
+    if compiler is None:
+        _warn_no_compiler()
+        return fn
+    try:
+        return _compiled_function(fn, compiler)
+    except Exception as err:  # noqa: BLE001  (compiler error, unwritable cache: CasADi's virtual machine)
+        warnings.warn(f"compiling {name} failed ({str(err).splitlines()[0][:200]}); using CasADi's VM")
+        return fn
+
+
+# --------------------------------------------------------------------------------------
+# Internals: active sets and KKT solves
+# --------------------------------------------------------------------------------------
+
+
+def _classify(prob: "_Transcription", w: np.ndarray, lam_x: np.ndarray, g_val: np.ndarray, lam_g: np.ndarray,
+              tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Active bounds and rows by "multiplier > max(distance, tol)": (at lower, at upper, rows at
+    lower, rows at upper, ambiguous), the last True if some multiplier and distance are both
+    above tol and within AMBIGUITY_RATIO of each other."""
+    ineq = ~prob.is_equality
+
+    def side(lam: np.ndarray, dist_lo: np.ndarray, dist_up: np.ndarray, where: np.ndarray):
+        lo = where & (-lam > np.maximum(dist_lo, tol))
+        up = where & (lam > np.maximum(dist_up, tol))
+        dist = np.where(lam > 0, dist_up, dist_lo)
+        mag, d = np.abs(lam), np.maximum(dist, 0.0)
+        small, big = np.minimum(mag, d), np.maximum(mag, d)
+        amb = where & (small > tol) & (big < AMBIGUITY_RATIO * small)
+        return lo, up, amb
+
+    lower, upper, amb_w = side(lam_x, w - prob.lbw, prob.ubw - w, np.isfinite(prob.lbw) | np.isfinite(prob.ubw))
+    rows_lower, rows_upper, amb_g = side(lam_g, g_val - prob.lbg, prob.ubg - g_val, ineq)
+    amb_g[prob.fixed_rows] = False
+    amb_w[prob.fixed_slacks] = False
+    return lower, upper, rows_lower, rows_upper, bool(amb_w.any() or amb_g.any())
+
+
+def _factorize(K: sp.csc_matrix, n_primal: int) -> tuple[Any, bool]:
+    """Sparse LU of K, or of K + δ·diag(+1 primal, −1 dual) when K is singular: (lu, regularized).
+
+    The dual regularization gives the minimum-norm multipliers when constraints are linearly
+    dependent (LICQ fails); iterative refinement (_refined_solve) then removes the bias."""
+    try:
+        return spla.splu(K, permc_spec="COLAMD"), False
+    except RuntimeError:  # exactly singular
+        pass
+    sign = np.where(np.arange(K.shape[0]) < n_primal, 1.0, -1.0)
+    delta = REGULARIZATION * max(1.0, float(abs(K).max()))
+    return spla.splu((K + sp.diags(delta * sign)).tocsc(), permc_spec="COLAMD"), True
+
+
+def _refined_solve(K: sp.csc_matrix, lu: Any, rhs: np.ndarray, regularized: bool) -> tuple[np.ndarray, bool]:
+    """Solve K y = rhs with `lu` (of K or its regularization), with iterative refinement in the
+    regularized case: (y, degenerate), degenerate if K was singular or the solve ill-conditioned."""
+    y = lu.solve(rhs)
+    if regularized:
+        for _ in range(REFINEMENT_STEPS):
+            y = y + lu.solve(rhs - K @ y)
+    scale = max(float(np.max(np.abs(rhs))), 1e-300)
+    ill = (not np.all(np.isfinite(y))) or float(np.max(np.abs(y))) > ILL_CONDITIONED_GROWTH * scale
+    if not np.all(np.isfinite(y)):
+        y = np.zeros_like(y)
+    return y, regularized or ill
+
+
+def _solve_kkt(K: sp.csc_matrix, rhs: np.ndarray, n_primal: int) -> tuple[np.ndarray, Any, bool]:
+    """Solve K y = rhs by `_factorize` and `_refined_solve`: (y, lu, degenerate)."""
+    lu, regularized = _factorize(K, n_primal)
+    y, degenerate = _refined_solve(K, lu, rhs, regularized)
+    return y, lu, degenerate
+
+
+# --------------------------------------------------------------------------------------
+# Internals: batch workers and the torch autograd Functions
+# --------------------------------------------------------------------------------------
+
+
+_WORKER_MPC: MPC | None = None
+
+
+def _worker_init(mpc: MPC) -> None:
+    global _WORKER_MPC
+    _WORKER_MPC = mpc
+
+
+def _worker_solve(job: tuple) -> Solution:
+    assert _WORKER_MPC is not None
+    return _WORKER_MPC.solve(*job)
+
+
+class _PolicyFunction(torch.autograd.Function):
+    """a = π_θ(obs); backward: (grad_θ, grad_obs_b) = Σ_b / per b of policy_vjps(sol_b, grad_a_b)."""
+
+    @staticmethod
+    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, layer: "MPCLayer", warm_starts, p):
+        sols = layer._solve(obs, theta, None, warm_starts, p)
+        ctx.layer, ctx.sols = layer, sols
+        return torch.as_tensor(np.stack([s.u0 for s in sols]), dtype=torch.float64)
+
+    @staticmethod
+    def backward(ctx, grad_a: torch.Tensor):
+        mpc = ctx.layer.mpc
+        g = grad_a.detach().cpu().numpy()
+        t0 = time.perf_counter()
+        before = mpc.degenerate_gradients
+        vjps = [mpc.policy_vjps(sol, g[i]) for i, sol in enumerate(ctx.sols)]
+        ctx.layer.last_sensitivity_time = time.perf_counter() - t0
+        ctx.layer.n_degenerate = mpc.degenerate_gradients - before
+        grad_theta = np.sum([gt for gt, _ in vjps], axis=0)
+        grad_obs = np.stack([gs for _, gs in vjps])
+        return torch.as_tensor(grad_theta, dtype=torch.float64), torch.as_tensor(grad_obs, dtype=torch.float64), \
+            None, None, None
+
+
+class _ValueFunction(torch.autograd.Function):
+    """V_θ(obs) or Q_θ(obs, act); backward by the Lagrangian gradient w.r.t. θ, s and a."""
+
+    @staticmethod
+    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, act: torch.Tensor | None, layer: "MPCLayer",
+                warm_starts, p):
+        sols = layer._solve(obs, theta, act, warm_starts, p)
+        ctx.layer, ctx.sols, ctx.has_action = layer, sols, act is not None
+        return torch.as_tensor(np.array([s.value if s.success else 0.0 for s in sols]), dtype=torch.float64)
+
+    @staticmethod
+    def backward(ctx, grad_v: torch.Tensor):
+        mpc = ctx.layer.mpc
+        g = grad_v.detach().cpu().numpy()
+        grads_P = np.stack([g[i] * mpc.lagrangian_gradient(sol) for i, sol in enumerate(ctx.sols)])
+        theta_slice = mpc.transcription("V").theta_in_P
+        grad_theta = torch.as_tensor(grads_P[:, theta_slice].sum(axis=0), dtype=torch.float64)
+        grad_obs = torch.as_tensor(grads_P[:, :mpc.nx], dtype=torch.float64)
+        grad_act = torch.as_tensor(grads_P[:, mpc.nx:mpc.nx + mpc.nu], dtype=torch.float64) if ctx.has_action else None
+        return grad_theta, grad_obs, grad_act, None, None, None

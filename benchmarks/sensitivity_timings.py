@@ -7,7 +7,7 @@ step by up to MASS_INCREASE (each solve warm-started from the previous one). At 
 ∂π/∂θ is computed by
 
     finitedifferences  forward differences, n_θ re-solves warm-started from the solution
-    numpy              the reduced KKT system K X = -R (from mpc.kkt_system), dense LAPACK solve
+    numpy              the reduced KKT system K X = -R (benchmarks/kkt_baselines.py), dense LAPACK solve
     splinalg           the same K and R, scipy.sparse.linalg.spsolve with all n_θ right-hand sides
     mpc_core           mpc.policy_jacobian: Riccati recursion over the stages, nu directions,
                        Jacobian-times-vector products for the θ-derivative of the KKT residual
@@ -15,7 +15,7 @@ step by up to MASS_INCREASE (each solve warm-started from the previous one). At 
 
 Every timing includes the active-set detection and the evaluation of the KKT blocks at the
 solution (nothing is cached between methods); numpy and splinalg include building the reduced
-KKT matrix and R with mpc.kkt_system (whole-NLP CasADi Functions, as a rebuilt NLP would).
+KKT matrix and R with kkt_baselines.reduced_kkt (whole-NLP CasADi Functions, as a rebuilt NLP would).
 `solve` is the IPOPT solve of the same MPC along the sweep (warm-started from the previous
 sweep point). With --jit (default) the MPC is built with jit=True: compiled per-stage
 functions for mpc_core's sensitivities and for IPOPT's Hessian of the Lagrangian. Results are
@@ -43,6 +43,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
+from benchmarks.kkt_baselines import reduced_kkt as textbook_kkt  # noqa: E402
 
 torch.set_num_threads(1)
 from envs import chain_mass  # noqa: E402
@@ -100,10 +101,9 @@ def finite_differences(mpc, sol, s, p):
 
 
 def reduced_kkt(mpc, sol):
-    """K, R and the u0 rows of the reduced KKT system, built afresh (no cache)."""
+    """K, R and the u0 rows of the reduced KKT system, built afresh (active set included)."""
     sol._kkt = None
-    kkt = mpc.kkt_system(sol)
-    return kkt.matrix, kkt.rhs_theta, kkt.u0_rows
+    return textbook_kkt(mpc, sol)
 
 
 def jacobian_from_rows(X, rows, n_theta):
@@ -162,7 +162,7 @@ def benchmark(n_mass: int, args: Args, rng: np.random.Generator) -> tuple[dict, 
     times = {m: [] for m in METHODS + ("solve",)}
     diffs = {m: 0.0 for m in METHODS}
     sol = mpc.solve(s)  # builds the solver and the sensitivity functions (not timed)
-    mpc.policy_jacobian(sol), mpc.kkt_system(sol)
+    mpc.policy_jacobian(sol), textbook_kkt(mpc, sol)
     warm, n_interior, n_saturated = None, 0, 0
     for i, mass in enumerate(masses):
         m_vec = np.full(n_mass - 2, chain_mass.MASS_KG)

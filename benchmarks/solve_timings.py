@@ -99,7 +99,7 @@ def timed_solve(mpc, s, theta=None, warm_start=None):
 
 def benchmark_problem(name: str, kwargs: dict, args: Args, rng: np.random.Generator) -> list[dict]:
     env = envs.make_env(name, **kwargs)
-    mpc = envs.make_mpc(name, N=args.N, **kwargs)  # one MPC per jit setting; mpc.solver selects the solver
+    mpc = envs.make_mpc(name, N=args.N, jit=False, **kwargs)  # one MPC per jit setting; mpc.solver selects the solver
     mpc_jit = envs.make_mpc(name, N=args.N, jit=True, **kwargs) if args.jit else None
     variants = [(s, mpc) for s in args.solvers]
     variants += [(s, mpc_jit) for s in args.solvers if args.jit and s in ("ipopt", "sqp_hpipm")]

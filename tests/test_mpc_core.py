@@ -127,6 +127,10 @@ def check_all_derivatives(mpc: MPC, s: np.ndarray, theta: np.ndarray, expected: 
     assert rel_err(mpc.policy_jacobian(sol), jac_fd) <= MAX_REL_ERR
     v = np.linspace(1.0, -0.5, mpc.nu)
     assert rel_err(mpc.policy_vjp(sol, v), v @ jac_fd) <= MAX_REL_ERR
+    jac_s_fd = central_fd(lambda x: mpc.solve(x, theta=theta, warm_start=sol).u0, s)
+    assert rel_err(mpc.policy_state_jacobian(sol), jac_s_fd) <= MAX_REL_ERR
+    vjp_theta, vjp_s = mpc.policy_vjps(sol, v)
+    assert rel_err(vjp_theta, v @ jac_fd) <= MAX_REL_ERR and rel_err(vjp_s, v @ jac_s_fd) <= MAX_REL_ERR
     assert rel_err(mpc.value_gradient(sol), central_fd(value, theta)[0]) <= MAX_REL_ERR
 
     # Q-problem at an action away from π(s), inside the bounds
@@ -179,10 +183,15 @@ def test_mpc_layer_backward_matches_finite_differences(linear_mpc, chain_mpcs, t
         fd = central_fd(lambda th: loss_fn(torch.as_tensor(th)).item(), theta0)[0]
         assert rel_err(theta.grad.numpy(), fd) <= MAX_REL_ERR, name
 
-    # gradient of V w.r.t. the observation
+    # gradients of V and of the policy w.r.t. the observation
     obs_t = torch.tensor(obs, requires_grad=True)
     layer.value(obs_t).sum().backward()
     fd_obs = central_fd(lambda x: layer.value(torch.as_tensor(x.reshape(obs.shape))).sum().item(), obs.ravel())[0]
+    assert rel_err(obs_t.grad.numpy().ravel(), fd_obs) <= MAX_REL_ERR
+    obs_t = torch.tensor(obs, requires_grad=True)
+    (layer(obs_t) * weights).sum().backward()
+    fd_obs = central_fd(lambda x: (layer(torch.as_tensor(x.reshape(obs.shape))) * weights).sum().item(), obs.ravel())[0]
+    assert np.abs(fd_obs).max() > 1e-3  # the test point's policy moves with the state
     assert rel_err(obs_t.grad.numpy().ravel(), fd_obs) <= MAX_REL_ERR
 
 
