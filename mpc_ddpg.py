@@ -41,6 +41,8 @@ DEFAULT_LEARN = {"chain_mass": ("k", "d"), "linear_system": ("V0", "b", "f", "A"
 # θ learning rates per env: relative steps of 0.1 % on chain_mass's exp-parameterized springs;
 # linear_system's θ (signed, unscaled, on an open-loop unstable plant) needs smaller steps
 THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
+# training budgets per env [env steps]: chain_mass needs about 4500 actor steps
+TOTAL_TIMESTEPS = {"chain_mass": 6000, "linear_system": 3000}
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
 
@@ -65,8 +67,8 @@ class Args:
     """MPC horizon N"""
     learn: tuple[str, ...] | None = None
     """learnable θ groups passed to envs.make_mpc (default: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
-    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] = "ipopt"
-    """NLP solver of the MPC"""
+    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
+    """NLP solver of the MPC (default: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -81,8 +83,8 @@ class Args:
     """optional box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
 
     # Algorithm specific arguments
-    total_timesteps: int = 3000
-    """total timesteps of the experiments"""
+    total_timesteps: int | None = None
+    """total timesteps of the experiments (default: TOTAL_TIMESTEPS of the env)"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
@@ -100,8 +102,14 @@ class Args:
     learning_starts: int = 300
     """timestep to start learning (before: MPC actor with noise, or random actions for the MLP)"""
     actor_starts: int = 1500
-    """timestep to start the actor updates: until then the critics learn alone, so that an
-    untrained critic's gradient does not pull the (already good) MPC actor away"""
+    """timestep to start the MPC actor's updates (the MLP actor starts at learning_starts, as in
+    CleanRL; the critics and their targets learn from learning_starts in both cases). Until then
+    θ stays at θ0, so that the gradient of a young critic does not pull the (already good) MPC
+    away. Measured (mpc_td3.py --env chain_mass, seeds 1, 2; untrained MPC -0.246): with
+    actor_starts = learning_starts the evaluation return drops to -0.308, -0.373 after 1000
+    steps and is back at the untrained level only after 2000-3000 steps; with 1500 no
+    evaluation is below the untrained MPC, and the final returns are the same or better
+    (-0.1886 vs -0.1880, -0.1900 vs -0.1931)"""
     policy_frequency: int = 2
     """the frequency of training policy (delayed)"""
     reward_scale: float = 1.0
@@ -123,7 +131,9 @@ def make_env(args: Args):
 def make_mpc(args: Args):
     learn = DEFAULT_LEARN[args.env] if args.learn is None else args.learn
     kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
-    return envs.make_mpc(args.env, N=args.horizon, solver=args.solver, learn=learn,
+    if args.solver is not None:
+        kwargs["solver"] = args.solver
+    return envs.make_mpc(args.env, N=args.horizon, learn=learn,
                          tol=args.mpc_tol, max_iter=args.mpc_max_iter, **kwargs)
 
 
@@ -320,6 +330,8 @@ def main(args: Args):
         return evaluate_saved_model(args)
     if args.theta_lr is None:
         args.theta_lr = THETA_LR[args.env]
+    if args.total_timesteps is None:
+        args.total_timesteps = TOTAL_TIMESTEPS[args.env]
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text(
@@ -343,6 +355,8 @@ def main(args: Args):
     actor, target_actor = build_actor(args, env)
     is_mpc = isinstance(actor, MPCActor)
     mpc = actor.layer.mpc if is_mpc else None
+    # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts
+    actor_starts = max(args.actor_starts, args.learning_starts) if is_mpc else args.learning_starts
     qf1 = QNetwork(env)
     qf1_target = QNetwork(env)
     qf1_target.load_state_dict(qf1.state_dict())
@@ -352,6 +366,7 @@ def main(args: Args):
     rb = ReplayBuffer(min(args.buffer_size, max(args.total_timesteps, 1)), env.observation_space.shape[0], env.action_space.shape[0])
     timers = defaultdict(float)  # seconds per phase, summed over the run
     solves = failures = 0
+    degenerate = degenerate_interval = policy_gradients = 0  # degenerate policy gradients (MPCLayer.n_degenerate)
     eval_return, eval_violation = evaluate(actor, eval_env, args)
     untrained_eval_return, untrained_eval_violation = eval_return, eval_violation
     writer.add_scalar("eval/episodic_return", eval_return, 0)
@@ -429,7 +444,7 @@ def main(args: Args):
             t0 = time.perf_counter()
             data_obs, data_actions, data_next_obs, data_rewards, data_dones, data_sols, data_next_sols = rb.sample(args.batch_size, rng)
             with torch.no_grad():
-                if is_mpc and global_step <= args.actor_starts:
+                if is_mpc and global_step <= actor_starts:
                     # until the actor starts θ' = θ = θ0, so π_θ'(s') is the action already solved at s'
                     next_state_actions = torch.as_tensor(np.stack([sol.u0 for sol in data_next_sols]), dtype=torch.float32)
                     valid_targets = torch.tensor([sol.success for sol in data_next_sols])
@@ -440,7 +455,7 @@ def main(args: Args):
                 next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
             t1 = time.perf_counter()
             timers["critic_target_solve"] += t1 - t0
-            if is_mpc and global_step > args.actor_starts:
+            if is_mpc and global_step > actor_starts:
                 solves, failures = solves + args.batch_size, failures + int((~valid_targets).sum())
 
             # targets whose MPC solve failed are masked out of the critic loss
@@ -453,32 +468,38 @@ def main(args: Args):
             q_optimizer.step()
             timers["critic_update"] += time.perf_counter() - t1
 
-            if global_step > args.actor_starts and global_step % args.policy_frequency == 0:
-                t0 = time.perf_counter()
-                actor_actions = actor(data_obs, warm_starts=data_sols)
-                valid = actor.last_success
-                t1 = time.perf_counter()
-                # samples whose MPC solve failed are masked out of the actor loss
-                actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
-                actor_optimizer.zero_grad()
-                actor_loss.backward()
-                actor_optimizer.step()
-                if is_mpc:
-                    actor.project()
-                    solves, failures = solves + args.batch_size, failures + int((~valid).sum())
-                t2 = time.perf_counter()
-                timers["actor_solve"] += t1 - t0
-                timers["actor_backward"] += t2 - t1
-                timers["actor_updates"] += 1
+            if global_step % args.policy_frequency == 0:
+                if global_step > actor_starts:
+                    t0 = time.perf_counter()
+                    actor_actions = actor(data_obs, warm_starts=data_sols)
+                    valid = actor.last_success
+                    t1 = time.perf_counter()
+                    # samples whose MPC solve failed are masked out of the actor loss
+                    actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+                    if is_mpc:
+                        actor.project()
+                        solves, failures = solves + args.batch_size, failures + int((~valid).sum())
+                        degenerate_interval += actor.layer.n_degenerate
+                        degenerate += actor.layer.n_degenerate
+                        policy_gradients += args.batch_size
+                    t2 = time.perf_counter()
+                    timers["actor_solve"] += t1 - t0
+                    timers["actor_backward"] += t2 - t1
+                    timers["actor_updates"] += 1
 
-                # update the target network
+                # update the target networks at CleanRL's cadence from learning_starts: the critic
+                # targets also during the MPC actor's warm-up, the target actor once the actor moves
                 for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
                     target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                if is_mpc:
-                    target_actor.polyak_update(actor, args.tau)
-                else:
-                    for param, target_param in zip(actor.parameters(), target_actor.parameters()):
-                        target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                if global_step > actor_starts:
+                    if is_mpc:
+                        target_actor.polyak_update(actor, args.tau)
+                    else:
+                        for param, target_param in zip(actor.parameters(), target_actor.parameters()):
+                            target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
 
             if global_step % LOG_EVERY == 0:
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
@@ -487,6 +508,9 @@ def main(args: Args):
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                 if is_mpc:
                     writer.add_scalar("mpc/failures", failures, global_step)
+                    # degenerate policy gradients (singular/ill-conditioned KKT) since the last log
+                    writer.add_scalar("mpc/degenerate_gradients", degenerate_interval, global_step)
+                    degenerate_interval = 0
                     writer.add_scalar("mpc/failure_rate", failures / max(solves, 1), global_step)
                     writer.add_scalar("mpc/sensitivity_time", actor.layer.last_sensitivity_time, global_step)
                     writer.add_scalar("mpc/batch_solve_time", timers["actor_solve"] / max(timers["actor_updates"], 1), global_step)
@@ -518,13 +542,15 @@ def main(args: Args):
     print(
         f"{run_name}: eval return {eval_return:.4f} (untrained {untrained_eval_return:.4f}), "
         f"constraint violation {eval_violation:.4g} (untrained {untrained_eval_violation:.4g}), "
-        f"MPC failures {failures}/{solves} ({100 * failures / max(solves, 1):.2f} %), wall time {wall_time:.0f} s; "
+        f"MPC failures {failures}/{solves} ({100 * failures / max(solves, 1):.2f} %), "
+        f"degenerate policy gradients {degenerate}/{policy_gradients}, wall time {wall_time:.0f} s; "
         f"ms per step: {split}"
     )
     return {
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,
+        "degenerate_gradients": degenerate, "policy_gradients": policy_gradients,
         "ms_per_step": per_step_ms, "theta": theta_by_name(actor),
         "theta_initial": dict(zip(mpc.theta_names, mpc.theta.tolist())) if mpc is not None else {},
     }

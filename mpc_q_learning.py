@@ -5,33 +5,54 @@ The MPC scheme is the function approximator (Gros & Zanon 2020):
     Q_θ(s, a) = optimal cost with u0 fixed to a.
 L is a COST and the MPC minimizes it, so the TD error and the semi-gradient step on ½δ²
 (the target treated as fixed) read
-    δ = L(s, a) + γ V_θ(s+) − Q_θ(s, a),      θ ← θ + α δ ∇θQ_θ(s, a).
+    δ = L + γ V_θ(s+) − Q_θ(s, a),      θ ← θ + α δ ∇θQ_θ(s, a),
+with L the env's cost of the step (L(s, a), or L(s+, a) with --cost-at-successor).
 ∇θQ is the gradient of the Lagrangian at the Q-solution (no extra solve, no finite differences).
 
-The MPC is the paper's: env linear_system, N = 40, γ = 0.9 (the same γ in the MPC and in δ),
-θ = (V0, b, f, A, B) from their initial values, 30 episodes × 100 steps, one update per episode
-with the mean of δ ∇θQ over its steps (as the paper's published example does). The learning
-settings differ from the paper's, because its stated ones do not reproduce its result here:
-    paper (--learning-rate 1e-4 --exploration-noise 0 --no-anneal-lr --max-grad-norm 0), seed 1:
-        θ barely moves (b_0 = -0.0024, V0 = 0.0020 after 30 episodes), 32-53 violating steps in
-        every episode, cost 81.9 → 85.7. The mean TD error is +0.66 per step (the nominal model
-        predicts none of the violations' cost). V0 would absorb such an offset, but it enters
-        δ only as -(1 - γ) V0, and the parameters with larger ∂Q/∂θ take the offset instead:
-        the mean update direction is +1.48 ± 0.44 for b_1 (a steady drift), -0.81 ± 1.30 for
-        b_0 (no clear signal), +0.67 for V0. Per-step updates with α = 1e-4 diverge.
-    defaults here: α = 2e-2 annealed linearly towards 0 (α_e = α (1 - e/30), as CleanRL's
-        --anneal-lr), each update direction clipped to norm 1 (only the first 2-8 updates, whose
-        violations give norms of 2-9, are clipped; later norms are ≈ 0.05), Gaussian exploration
-        noise of std 0.3 decaying linearly to 0 at episode 20, so episodes 20-29 are greedy.
-Measured with the defaults, seeds 1-5: episode cost 83-106 → 5.8-7.6 (episode 29), no violating
-step in episodes 20-29 nor in the final evaluation, b_0 → -0.069 to -0.081 (the disturbance
-mean is -0.05; the paper: b "slightly exceeds" it), 30-55 s wall time.
-The margin beyond -0.05 is what removes the last violations, and it has a price: near the
-Q-learning fixed point (constant α: b_0 ≈ -0.055 to -0.06) about 0.1-0.3 steps per episode
-violate x_0 ≥ 0 by less than 0.005, which under L's exact penalty (w = 100) costs less than
-backing off further (greedy evaluation of one learned θ with b_0 set to -0.055: cost 5.0, to
--0.07: 6.6, over 8 episodes). Exploration drives b_0 to the conservative side and annealing α
-keeps it there, so the zero-violation result rests on the schedule, not on convergence.
+The defaults are the paper's case study with the paper's stated settings: env linear_system,
+N = 40, γ = 0.9 (the same γ in the MPC and in δ), θ = (V0, b, f, A, B) from their initial
+values, 30 episodes × 100 steps, α = 1e-4, no exploration, one update per episode with the mean
+of δ ∇θQ over its steps. The env's cost is the one of the authors' code that made the paper's
+figures (the paper's text does not state the true system's cost; envs/linear_system.py): a
+violation costs 100 per violated side (--violation-cost indicator), charged at the state after
+the step, L(s+, a) (--cost-at-successor; δ then uses that L).
+Measured with the defaults, seeds 1-5 (22-27 s each): violating steps per episode
+    seed 1: 46, 49, then 0          seed 2: 42, 29, then 0          seed 3: 41, 48, 1, 0, 1, then 0
+    seed 4: 32, 35, 6, 0, 0, 1, then 0                              seed 5: 34, 38, then 0
+none in episodes 6-29 nor in the final evaluation; b_0 → -0.095, -0.077, -0.070, -0.067, -0.086
+(the disturbance mean is -0.05; the paper: b "slightly exceeds" it); episode cost 3209-4609 →
+4.9-8.2 (episode 29); f → f_0 0.002-0.004, f_1 0.004-0.005, f_2 -0.004 to -0.006.
+Deviations from the paper, measured:
+    - the cost of the true system is the authors' code's, not the paper's text. With
+      ½·wᵀ·violation (--violation-cost penalty --no-cost-at-successor) the paper's settings do
+      not learn (seed 1: 33-53 violating steps in every episode, b_0 = -0.0018 after 30
+      episodes, cost 81.9 → 93.2): the first update direction mean(δ ∇θQ) has norm 2.8 and
+      moves b_0 by +1.9e-4, the wrong way; with the indicator its norm is 261 (b_0: -0.013).
+      With the indicator charged at s, L(s, a) as the paper's MDP reads (--no-cost-at-successor),
+      the violations also go after two updates (seeds 1-5: 46/18, 41/10, 40/19, 32/12, 33/20 in
+      episodes 0/1, then 0), but the first update is larger (norm 578, b_0: -0.038), b_0
+      overshoots to -0.101 to -0.166 and the episode cost plateaus at 12-40: each violation is
+      then charged to a step whose action could no longer avoid it.
+    - θ settles after the 2-5 updates that see violations, not after ~20 episodes: once no
+      step violates, α = 1e-4 moves θ by less than 1.3e-4 in 28 episodes (seeds 1, 2, 5), so
+      where b_0 ends depends on the seed through the size of those first updates.
+    - f ends at 2-6e-3 and b_1 at +0.018 to +0.029, outside the paper's plotted ranges
+      (f ∈ [-0.001, 0.003], b ∈ [-0.1, 0.01]). The authors' script passes a disturbance
+      U[-0.1, 0.1] instead of the paper's U[-0.1, 0]; with that (and L(s, a)), 3 seeds:
+      f ≈ 1e-3, b_0 ≈ -0.06, 9-17 violating steps in episode 0 only. The env keeps the paper's.
+    - IPOPT instead of acados, and the authors' code's small differences (V0 starts at 1e-3,
+      the mean over 98 of the 100 transitions) were not measured.
+The variant that learns with the paper's continuous penalty (the former defaults):
+    --violation-cost penalty --no-cost-at-successor --learning-rate 2e-2 --anneal-lr
+    --max-grad-norm 1 --exploration-noise 0.3
+α annealed linearly towards 0 (α_e = α (1 - e/30)), each update direction clipped to norm 1
+(the first 2-8 updates, whose violations give norms of 2-9), Gaussian exploration noise of std
+0.3 decaying to 0 at episode 20. Measured, seeds 1-5: cost 83-106 → 5.8-7.6, no violating step
+in episodes 20-29, b_0 → -0.069 to -0.081. Near its fixed point (constant α: b_0 ≈ -0.055 to
+-0.06) about 0.1-0.3 steps per episode violate x_0 ≥ 0 by less than 0.005, which under the
+continuous penalty costs less than backing off further; exploration drives b_0 to the
+conservative side and annealing α keeps it there, so there the zero-violation result rests on
+the schedule, not on convergence.
 
 Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/training.csv;
 `--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
@@ -40,7 +61,10 @@ total_episodes) is the final evaluation of the learned θ (no learning, no noise
 as episode_30 in the paper's figures.
 
     python mpc_q_learning.py --plot                         # the paper's case study
-    python mpc_q_learning.py --learning-rate 1e-4 --exploration-noise 0 --no-anneal-lr --max-grad-norm 0
+    python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
+    python mpc_q_learning.py --no-cost-at-successor         # L(s, a), as the paper's MDP reads
+    python mpc_q_learning.py --violation-cost penalty --no-cost-at-successor --learning-rate 2e-2 \
+        --anneal-lr --max-grad-norm 1 --exploration-noise 0.3   # continuous penalty, tuned
     python mpc_q_learning.py --update step --learning-rate 1e-6   # one update per step
     python mpc_q_learning.py --env chain_mass --n-mass 3 --horizon 20
     python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
@@ -54,6 +78,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import csv
 import random
 import re
+import shutil
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -72,7 +97,7 @@ EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with se
 
 # Per-env defaults used when the corresponding Args field is None.
 ENV_DEFAULTS = {
-    "linear_system": dict(horizon=40, learning_rate=2e-2, learn=("V0", "b", "f", "A", "B"), length_kwarg="max_steps"),
+    "linear_system": dict(horizon=40, learning_rate=1e-4, learn=("V0", "b", "f", "A", "B"), length_kwarg="max_steps"),
     "chain_mass": dict(horizon=20, learning_rate=0.1, learn=("Q", "R", "k", "l", "d"),
                        length_kwarg="max_episode_steps"),
 }
@@ -88,6 +113,13 @@ class Args:
     """the task: linear_system (the paper's case study) or chain_mass"""
     n_mass: int = 3
     """chain_mass only: number of balls"""
+    violation_cost: Literal["indicator", "penalty"] = "indicator"
+    """linear_system only: the env's cost of a state-constraint violation, 'indicator' (100 per
+    violated side, the authors' code that made the paper's figures) or 'penalty' (½·wᵀ·violation,
+    w = 100, the paper's stage cost); see envs/linear_system.py"""
+    cost_at_successor: bool = True
+    """linear_system only: charge the stage cost at the state after the step, L(s+, a), as the
+    authors' env does (--no-cost-at-successor: L(s, a), the MDP as the paper writes it)"""
     horizon: int | None = None
     """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
     solver: str = "ipopt"
@@ -102,11 +134,11 @@ class Args:
     episode_length: int = 100
     """environment steps per episode"""
     learning_rate: float | None = None
-    """initial step size α of θ ← θ + α δ ∇θQ (None: 2e-2 for linear_system, 0.1 for chain_mass;
-    the paper states 1e-4, see the module docstring)"""
-    anneal_lr: bool = True
+    """initial step size α of θ ← θ + α δ ∇θQ (None: the paper's 1e-4 for linear_system, 0.1 for
+    chain_mass)"""
+    anneal_lr: bool = False
     """anneal α linearly per episode: α_e = α (1 − e / total_episodes)"""
-    max_grad_norm: float = 1.0
+    max_grad_norm: float = 0.0
     """clip the Euclidean norm of each update direction mean(δ ∇θQ) to this value (0: no clipping)"""
     update: Literal["step", "episode"] = "episode"
     """'step': one update after every environment step; 'episode': one update at the end of
@@ -117,8 +149,9 @@ class Args:
     """transitions per update when replaying; each is re-solved under the current θ"""
     learning_starts: int = 100
     """with replay: environment steps before the first update"""
-    exploration_noise: float = 0.3
-    """std of Gaussian noise added to π(s) (in units of the action bounds' half width)"""
+    exploration_noise: float = 0.0
+    """std of Gaussian noise added to π(s) (in units of the action bounds' half width; the paper
+    uses none)"""
     exploration_noise_final: float | None = 0.0
     """if set, the noise std decays linearly to this value (None: constant noise)"""
     exploration_fraction: float = 2 / 3
@@ -131,6 +164,8 @@ class Args:
     """start from the θ saved in this file (with --total-episodes 0: evaluate it)"""
     plot: bool = False
     """draw the paper's two figures from the CSVs (PNG files in runs/{run_name}/)"""
+    plot_dir: str | None = None
+    """with --plot: also copy the two PNGs and training.csv here (e.g. docs/q_learning)"""
     runs_dir: str = "runs"
     """directory that receives runs/{run_name}/"""
     progress_bar: bool = True
@@ -233,8 +268,10 @@ def write_csv(path: str, header: list[str], rows: list[list]) -> None:
         writer.writerows(rows)
 
 
-def plot_run(run_dir: str) -> list[str]:
-    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution."""
+def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
+    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution.
+    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b)."""
+    hlines = hlines or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -258,6 +295,8 @@ def plot_run(run_dir: str) -> list[str]:
                 ax.plot(data["k"], data[c], color=color, alpha=1.0 if j == 0 else 0.6,
                         label=label if j == 0 else None)
         ax.set_ylabel(cols[0] if len(cols) == 1 else ("states" if cols is states else "inputs"))
+        if len(cols) == 1 and cols[0] in hlines:
+            ax.axhline(hlines[cols[0]], color="k", linestyle="--", linewidth=0.8)
         ax.grid(True)
     axes[-1].set_yscale("log")
     axes[-1].set_ylabel("L")
@@ -277,6 +316,8 @@ def plot_run(run_dir: str) -> list[str]:
         for c in cols:
             ax.plot(episodes, training[c], label=c)
         ax.set_ylabel(base)
+        if base in hlines:
+            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8)
         ax.grid(True)
         if len(cols) <= 6:
             ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5))
@@ -316,7 +357,10 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
 
     env_kwargs = {defaults["length_kwarg"]: args.episode_length}
-    env_kwargs.update({"n_mass": args.n_mass} if args.env == "chain_mass" else {})
+    if args.env == "chain_mass":
+        env_kwargs["n_mass"] = args.n_mass
+    else:
+        env_kwargs.update(violation_cost=args.violation_cost, cost_at_successor=args.cost_at_successor)
     mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
     env = envs.make_env(args.env, **env_kwargs)
     mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
@@ -432,6 +476,7 @@ def main(args: Args) -> dict:
         writer.add_scalar("mpc/solve_time", float(np.mean(timer.solve_times[episode_solves])), global_step)
         writer.add_scalar("mpc/iterations", float(np.mean(timer.iterations[episode_solves])), global_step)
         writer.add_scalar("mpc/failures", n_failures, global_step)
+        writer.add_scalar("mpc/degenerate_gradients", mpc.degenerate_gradients, global_step)
         writer.add_scalar("mpc/skipped_updates", n_skipped, global_step)
         writer.add_scalar("mpc/sensitivity_time", (timer.gradient - gradients_before) / max(len(rows), 1), global_step)
         for name, value in zip(mpc.theta_names, mpc.theta):
@@ -444,7 +489,18 @@ def main(args: Args) -> dict:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
         torch.save({"theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": hyperparameters}, model_path)
         print(f"model saved to {model_path}")
-    figures = plot_run(run_dir) if args.plot else []
+    figures = []
+    if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
+        from envs import linear_system
+
+        hlines = {"x_0": 0.0, "b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} \
+            if args.env == "linear_system" else {}
+        figures = plot_run(run_dir, hlines)
+        if args.plot_dir:
+            os.makedirs(args.plot_dir, exist_ok=True)
+            for path in figures + [os.path.join(run_dir, "training.csv")]:
+                shutil.copy(path, args.plot_dir)
+            figures += [os.path.join(args.plot_dir, os.path.basename(path)) for path in figures]
     writer.close()
     env.close()
 
@@ -454,6 +510,7 @@ def main(args: Args) -> dict:
     summary = {
         "run_dir": run_dir, "episode_costs": episode_costs, "episode_violations": episode_violations,
         "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "failures": total_failures,
+        "degenerate_gradients": mpc.degenerate_gradients,
         "skipped_updates": total_skipped, "clipped_updates": total_clipped,
         "wall_time": time.time() - start_time, "n_steps": n_steps,
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
@@ -469,7 +526,8 @@ def main(args: Args) -> dict:
     if args.final_eval:
         costs_note += f", final evaluation {episode_costs[-1]:.3f}"
     print(f"{costs_note} | violations per episode "
-          f"{episode_violations} | failed solves {total_failures}, skipped updates {total_skipped}, "
+          f"{episode_violations} | failed solves {total_failures}, degenerate gradients {mpc.degenerate_gradients}, "
+          f"skipped updates {total_skipped}, "
           f"clipped updates {total_clipped} | "
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
           f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "

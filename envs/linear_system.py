@@ -1,14 +1,29 @@
 """linear_system: the paper's Q-learning case study (section 5.2; Gros & Zanon 2020).
 
 True system  s+ = A_true s + B_true a + [e, 0],  e ~ U[E_LOW, E_HIGH]  (drives s_0 to its bound)
-Stage cost   L(s, a) = ½ (‖s‖² + ‖a‖² + wᵀ(max(0, lb − s) + max(0, s − ub)))
+Stage cost   L(s, a) = ½ (‖s‖² + ‖a‖²) + violation cost, with one of two violation costs:
+    "penalty"    ½ wᵀ(max(0, lb − s) + max(0, s − ub)), w = [100, 100]: the paper's text. The
+                 paper states the MPC's stage cost ½(‖x‖² + ‖u‖² + wᵀσ) (eq. lti_stage_cost)
+                 and no separate cost of the true system; this is that stage cost with the
+                 violations as slacks. Continuous: ~0.5 per step for a violation of 0.01.
+    "indicator"  100 · [any(s < lb)] + 100 · [any(s > ub)], 100 per violated side: the
+                 authors' code whose runs made the paper's figures (mpc4rl,
+                 rlmpc/gym/linear_system/environment.py, `_reward_fn`:
+                 `any(get_lower_violation(...) > 0) * 1e2` plus the same for the upper side).
+                 Any violation, however small, costs 100; with it (charged at s+, below) the
+                 paper's α = 1e-4 reproduces the paper's figures (mpc_q_learning.py's defaults).
+When L is charged:
+    at s (default)       L(s_k, a_k), the paper's MDP (J = E Σ γ^k L(s_k, a_k), section 2.1).
+    at s+ (cost_at_successor=True)  L(s_k+1, a_k): the authors' env evaluates `_reward_fn` on
+                         the state after the step, so a violation is charged to the action that
+                         caused it. info["constraint_violation"] is then that of s_k+1 too.
 The MPC's nominal model (A, B) is wrong and has no disturbance: θ = (V0, b, f, A, B) lets RL
 fix that (b learns the mean disturbance, V0 and f shape the cost).
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import casadi as ca
 import gymnasium
@@ -17,22 +32,34 @@ import scipy.linalg
 
 A_TRUE = np.array([[0.9, 0.35], [0.0, 1.1]])
 B_TRUE = np.array([0.0813, 0.2])
-E_LOW, E_HIGH = -0.1, 0.0  # disturbance on the first state, uniform
+E_LOW, E_HIGH = -0.1, 0.0  # disturbance on the first state, uniform (the paper; the authors' script passes [-0.1, 0.1])
 A_NOMINAL = np.array([[1.0, 0.25], [0.0, 1.0]])
 B_NOMINAL = np.array([0.0312, 0.25])
 S0 = np.array([0.5, 0.5])  # default initial state
 S_LB, S_UB = np.array([0.0, -1.0]), np.array([1.0, 1.0])  # state constraints (relaxed)
 A_LB, A_UB = -1.0, 1.0  # input bounds
-VIOLATION_WEIGHT = np.array([100.0, 100.0])  # w in L(s, a)
+VIOLATION_WEIGHT = np.array([100.0, 100.0])  # w in L(s, a) ("penalty") and in the MPC's slack penalty
+INDICATOR_COST = 100.0  # cost per violated side (lower, upper) of the "indicator" violation cost
+VIOLATION_COSTS = ("penalty", "indicator")
 N_STEPS = 100  # steps per episode
 NX, NU = 2, 1
 
 
-def stage_cost(s: np.ndarray, a: np.ndarray) -> tuple[float, float]:
-    """True stage cost L(s, a) and the constraint violation Σ(max(0, lb−s) + max(0, s−ub))."""
-    violation = np.maximum(0.0, S_LB - s) + np.maximum(0.0, s - S_UB)
-    cost = 0.5 * (s @ s + a @ a + VIOLATION_WEIGHT @ violation)
-    return float(cost), float(violation.sum())
+def stage_cost(s: np.ndarray, a: np.ndarray, violation_cost: str = "penalty") -> tuple[float, float]:
+    """True stage cost L(s, a) and the constraint violation Σ(max(0, lb−s) + max(0, s−ub)).
+
+    violation_cost: "penalty" (½ wᵀ violation, the paper's text) or "indicator" (100 per
+    violated side, the authors' code); see the module docstring.
+    """
+    lower, upper = np.maximum(0.0, S_LB - s), np.maximum(0.0, s - S_UB)
+    if violation_cost == "penalty":
+        penalty = 0.5 * VIOLATION_WEIGHT @ (lower + upper)
+    elif violation_cost == "indicator":
+        penalty = INDICATOR_COST * (float(np.any(lower > 0.0)) + float(np.any(upper > 0.0)))
+    else:
+        raise ValueError(f"unknown violation_cost {violation_cost!r}; choose from {VIOLATION_COSTS}")
+    cost = 0.5 * (s @ s + a @ a) + penalty
+    return float(cost), float((lower + upper).sum())
 
 
 class LinearSystemEnv(gymnasium.Env):
@@ -41,14 +68,22 @@ class LinearSystemEnv(gymnasium.Env):
     Args:
         random_initial_state: sample s0 uniformly in [0, 1] × [-1, 1] instead of S0.
         max_steps: episode length (truncated afterwards).
+        violation_cost: "penalty" (continuous, the paper's text) or "indicator" (100 per
+            violated side, the authors' code); see the module docstring.
+        cost_at_successor: charge L at the state after the step, L(s+, a), as the authors'
+            code does, instead of L(s, a), the paper's MDP.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, random_initial_state: bool = False, max_steps: int = N_STEPS) -> None:
+    def __init__(self, random_initial_state: bool = False, max_steps: int = N_STEPS,
+                 violation_cost: Literal["penalty", "indicator"] = "penalty", cost_at_successor: bool = False) -> None:
+        if violation_cost not in VIOLATION_COSTS:
+            raise ValueError(f"unknown violation_cost {violation_cost!r}; choose from {VIOLATION_COSTS}")
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (NX,), dtype=np.float64)
         self.action_space = gymnasium.spaces.Box(A_LB, A_UB, (NU,), dtype=np.float64)
         self.random_initial_state, self.max_steps = random_initial_state, max_steps
+        self.violation_cost, self.cost_at_successor = violation_cost, cost_at_successor
         self.state, self.steps = S0.copy(), 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -62,9 +97,11 @@ class LinearSystemEnv(gymnasium.Env):
 
     def step(self, action: Any):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(NU), A_LB, A_UB)
-        cost, violation = stage_cost(self.state, a)
+        cost, violation = stage_cost(self.state, a, self.violation_cost)
         e = self.np_random.uniform(E_LOW, E_HIGH)
         self.state = A_TRUE @ self.state + B_TRUE * a[0] + np.array([e, 0.0])
+        if self.cost_at_successor:
+            cost, violation = stage_cost(self.state, a, self.violation_cost)
         self.steps += 1
         truncated = self.steps >= self.max_steps
         info = {"stage_cost": cost, "constraint_violation": violation}

@@ -1,4 +1,5 @@
-"""Tests of mpc_q_learning.py: a short real training run, its outputs, and the TD update."""
+"""Tests of mpc_q_learning.py: a short real training run, its outputs, the TD update, the
+linear_system violation costs, and (slow) the paper's case study with the paper's settings."""
 
 import os
 import sys
@@ -64,9 +65,10 @@ def test_short_run_writes_figure_data(short_run):
         np.testing.assert_array_equal(episode[:, 0], np.arange(20))
         np.testing.assert_allclose(episode[0, 1:3], [0.5, 0.5])  # the env's s0
         assert np.all(np.abs(episode[:, 3]) <= 1.0 + 1e-9)
-        # the stage cost column is the env's L(s, a), recomputed here from s and a
-        costs = [envs.linear_system.stage_cost(row[1:3], row[3:4])[0] for row in episode]
-        np.testing.assert_allclose(episode[:, 4], costs, rtol=1e-12)
+        # the cost column is the env's cost of the step, by default L(s+, a) with the indicator
+        # violation cost (the authors' code), recomputed here from the next row's s and this row's a
+        costs = [envs.linear_system.stage_cost(nxt[1:3], row[3:4], "indicator")[0] for row, nxt in zip(episode, episode[1:])]
+        np.testing.assert_allclose(episode[:-1, 4], costs, rtol=1e-12)
         assert episode[:, 4].sum() == pytest.approx(training[i, -2])
     for png in out["figures"]:
         assert os.path.getsize(png) > 10_000
@@ -80,18 +82,18 @@ def test_short_run_writes_tensorboard_scalars(short_run):
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
     expected = {"losses/td_error", "charts/episodic_cost", "charts/episodic_return", "charts/constraint_violations",
-                "charts/SPS", "mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/sensitivity_time",
+                "charts/SPS", "mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients",
+                "mpc/sensitivity_time",
                 *[f"theta/{n}" for n in out["theta"]]}
     assert expected <= tags, expected - tags
     costs = [e.value for e in acc.Scalars("charts/episodic_cost")]
     np.testing.assert_allclose(costs, out["episode_costs"][:3], rtol=1e-6)
     assert [e.step for e in acc.Scalars("charts/episodic_cost")] == [20, 40, 60]
-    # default schedules: α annealed linearly, noise 0.3 → 0 over the first 2/3 of the episodes
-    alpha = ql.ENV_DEFAULTS["linear_system"]["learning_rate"]
-    np.testing.assert_allclose([e.value for e in acc.Scalars("charts/learning_rate")],
-                               [alpha, alpha * 2 / 3, alpha / 3], rtol=1e-6)
-    np.testing.assert_allclose([e.value for e in acc.Scalars("charts/exploration_noise")], [0.3, 0.15, 0.0],
-                               rtol=1e-6, atol=1e-12)
+    # the paper's settings: constant α = 1e-4, no exploration
+    np.testing.assert_allclose([e.value for e in acc.Scalars("charts/learning_rate")], [1e-4] * 3, rtol=1e-6)
+    np.testing.assert_allclose([e.value for e in acc.Scalars("charts/exploration_noise")], [0.0] * 3)
+    degenerate = [e.value for e in acc.Scalars("mpc/degenerate_gradients")]  # the MPC's cumulative counter
+    assert len(degenerate) == 4 and degenerate == sorted(degenerate) and degenerate[-1] == out["degenerate_gradients"]
     assert len(acc.Scalars("losses/update_norm")) == 3
     b0 = acc.Scalars("theta/b_0")[-1].value
     assert b0 == pytest.approx(out["theta"]["b_0"], rel=1e-6, abs=1e-9)
@@ -175,13 +177,53 @@ def test_update_direction_is_clipped_to_max_grad_norm():
     np.testing.assert_allclose(mpc.theta - theta0, 1e-3 * 0.5 * expected, rtol=1e-9, atol=1e-15)
 
 
-def test_paper_settings_parse_from_the_command_line():
-    args = tyro.cli(ql.Args, args=["--learning-rate", "1e-4", "--exploration-noise", "0", "--no-anneal-lr",
-                                   "--max-grad-norm", "0"])
-    assert (args.learning_rate, args.exploration_noise, args.anneal_lr, args.max_grad_norm) == (1e-4, 0.0, False, 0.0)
+def test_defaults_are_the_papers_settings():
     defaults = ql.Args()
-    assert defaults.anneal_lr and defaults.max_grad_norm == 1.0 and defaults.exploration_noise_final == 0.0
-    assert defaults.exploration_fraction * defaults.total_episodes == 20  # greedy in the last 10 episodes
+    assert (defaults.env, defaults.total_episodes, defaults.episode_length, defaults.gamma) == ("linear_system", 30, 100, 0.9)
+    assert ql.ENV_DEFAULTS["linear_system"]["horizon"] == 40 and defaults.horizon is None
+    assert ql.ENV_DEFAULTS["linear_system"]["learning_rate"] == 1e-4 and defaults.learning_rate is None
+    assert defaults.exploration_noise == 0.0 and not defaults.anneal_lr and defaults.max_grad_norm == 0.0
+    assert defaults.update == "episode" and defaults.buffer_size == 0  # one mean TD update per episode
+    assert defaults.violation_cost == "indicator"  # the authors' code (see envs/linear_system.py)
+    # the annealed, clipped variant with exploration stays reachable by flags
+    args = tyro.cli(ql.Args, args=["--violation-cost", "penalty", "--learning-rate", "2e-2", "--anneal-lr",
+                                   "--max-grad-norm", "1", "--exploration-noise", "0.3"])
+    assert (args.violation_cost, args.learning_rate, args.anneal_lr, args.max_grad_norm, args.exploration_noise) == \
+        ("penalty", 2e-2, True, 1.0, 0.3)
+    assert args.exploration_noise_final == 0.0 and args.exploration_fraction * args.total_episodes == 20
+
+
+def test_linear_system_violation_costs():
+    from envs import linear_system as ls
+    a = np.array([0.2])
+    for s, lower, upper in (([0.5, 0.5], 0.0, 0.0), ([-0.01, 0.5], 0.01, 0.0), ([-0.01, -1.5], 0.51, 0.0),
+                            ([1.2, -1.5], 0.5, 0.2), ([-0.3, 1.1], 0.3, 0.1)):
+        s = np.array(s)
+        base = 0.5 * (s @ s + a @ a)
+        penalty, violation = ls.stage_cost(s, a, "penalty")
+        indicator, violation_i = ls.stage_cost(s, a, "indicator")
+        assert violation == violation_i == pytest.approx(lower + upper)
+        assert penalty == pytest.approx(base + 0.5 * 100 * (lower + upper))  # ½ wᵀ violation, w = 100
+        assert indicator == pytest.approx(base + 100 * (lower > 0) + 100 * (upper > 0))  # 100 per violated side
+    assert ls.stage_cost(np.array([-1e-9, 0.0]), a, "indicator")[0] == pytest.approx(100.02)  # any violation costs 100
+    assert ls.stage_cost(np.array([0.5, 0.5]), a) == ls.stage_cost(np.array([0.5, 0.5]), a, "penalty")  # the default
+
+    for violation_cost in ("penalty", "indicator"):
+        for at_successor in (False, True):  # L(s, a) (the paper's MDP) or L(s+, a) (the authors' code)
+            env = envs.make_env("linear_system", violation_cost=violation_cost, cost_at_successor=at_successor)
+            obs, _ = env.reset(seed=0)
+            violations = []
+            for _ in range(8):  # full braking drives s_0 below 0 after 5 steps, and s_1 below -1
+                next_obs, reward, _, _, info = env.step(np.array([-1.0]))
+                charged = next_obs if at_successor else obs
+                cost, violation = ls.stage_cost(charged, np.array([-1.0]), violation_cost)
+                assert reward == -info["stage_cost"] == -cost and info["constraint_violation"] == violation
+                violations.append(violation > 0)
+                obs = next_obs
+            # the first violated state s_5 is charged at step 4 (s+) or at step 5 (s)
+            assert violations.index(True) == (4 if at_successor else 5)
+    with pytest.raises(ValueError, match="violation_cost"):
+        envs.make_env("linear_system", violation_cost="quadratic")
 
 
 def test_failed_solves_skip_the_update():
@@ -221,3 +263,36 @@ def test_linear_schedule():
     assert [ql.linear_schedule(0.2, 0.0, 4, t) for t in range(6)] == pytest.approx([0.2, 0.15, 0.1, 0.05, 0.0, 0.0])
     assert ql.linear_schedule(0.1, 0.1, 30, 7) == pytest.approx(0.1)
     assert ql.linear_schedule(0.3, 0.0, 0, 0) == 0.0
+
+
+def test_paper_settings_remove_the_violations_quickly(tmp_path):
+    """The defaults (the paper's settings: α = 1e-4, no exploration, one mean TD update per
+    episode; the authors' env cost) on a short horizon, seed 1: the violations of the first two
+    episodes are gone after two updates (measured: 40, 42, 0, 0, then 0 in the evaluation), and
+    b_0 backs off beyond the mean disturbance -0.05 (measured: -0.084)."""
+    out = ql.main(ql.Args(horizon=N_SHORT, total_episodes=4, runs_dir=str(tmp_path), progress_bar=False))
+    violations, costs = out["episode_violations"], out["episode_costs"]  # 4 training episodes + evaluation
+    assert violations[0] >= 20  # the initial model drives s_0 below its bound
+    assert max(violations[-3:]) < violations[0] / 10, violations
+    assert costs[-1] < 0.01 * costs[0], costs  # the indicator cost dominates the first episode
+    assert -0.12 < out["theta"]["b_0"] < -0.05, out["theta"]
+    assert out["failures"] == 0
+
+
+@pytest.mark.slow
+def test_paper_case_study_with_the_papers_settings(tmp_path):
+    """`python mpc_q_learning.py` (N = 40, 30 × 100 steps, the paper's settings), seed 1: the
+    violations are gone within 20 episodes (measured: 46, 49, then 0), b_0 settles beyond the
+    mean disturbance -0.05 (measured: -0.095), f stays of order 1e-3, and the episode cost falls
+    by more than two orders of magnitude (4609 → 8.2)."""
+    out = ql.main(ql.Args(runs_dir=str(tmp_path), progress_bar=False, plot=True))
+    violations, costs = out["episode_violations"], out["episode_costs"]
+    assert len(violations) == 31 and violations[0] >= 20
+    assert sum(violations[20:]) == 0 and sum(violations[5:]) <= 2, violations
+    assert max(costs[20:]) < 0.01 * costs[0], costs
+    _, training = read_csv(os.path.join(out["run_dir"], "training.csv"))
+    names = list(out["theta"])
+    b0 = training[:, 1 + names.index("b_0")]
+    assert -0.12 < b0[-1] < -0.05 and np.ptp(b0[-10:]) < 0.005, b0  # settled, beyond the mean disturbance
+    assert max(abs(out["theta"][f"f_{i}"]) for i in range(3)) < 0.01
+    assert out["failures"] == 0 and len(out["figures"]) == 2

@@ -1,5 +1,7 @@
 """mpc_td3.py and mpc_ddpg.py: short real training runs (TensorBoard scalars, θ moves, saved
-models evaluate to the same return) and the masking of failed MPC solves in the actor loss."""
+models evaluate to the same return), CleanRL's target-update cadence (the critic targets move
+from learning_starts, before the MPC actor starts), and the masking of failed MPC solves in the
+actor loss."""
 
 import os
 
@@ -22,7 +24,7 @@ from mpc_core import MPCLayer
 # tiny runs: ~150 steps, one evaluation episode, short horizon
 TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
             eval_frequency=100, policy_frequency=2)
-MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/sensitivity_time")
+MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients", "mpc/sensitivity_time")
 CLEANRL_KEYS = ("charts/episodic_return", "charts/SPS", "losses/qf1_loss", "losses/actor_loss", "eval/episodic_return")
 
 
@@ -48,6 +50,8 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch):
     assert np.all(np.isfinite(theta))
     assert np.max(np.abs(theta - theta0)) > 1e-4  # the actor updates moved θ
     assert result["solves"] > 150 and result["failures"] <= result["solves"]
+    # 29 actor updates (global_step 102, 104, ..., 158) of 4 policy gradients each
+    assert result["policy_gradients"] == 29 * 4 and 0 <= result["degenerate_gradients"] <= result["policy_gradients"]
     assert np.isfinite(result["eval_return"]) and result["eval_return"] < 0.0
 
     # the saved model evaluates (same deterministic episodes) to the same return
@@ -55,6 +59,66 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch):
     loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
     assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
     assert loaded["theta"] == pytest.approx(result["theta"])
+
+
+# the MPC actor waits for actor_starts; the run ends before it
+WARM_UP = dict(total_timesteps=90, learning_starts=50, actor_starts=1000, batch_size=4, horizon=5, eval_episodes=1,
+               eval_frequency=1000, policy_frequency=2)
+
+
+def record_initial_parameters(module_class, created):
+    """A subclass of module_class that appends (module, its parameters right after __init__ and
+    after each load_state_dict, loaded?) to `created`."""
+
+    def snapshot(module):
+        return {name: p.detach().clone() for name, p in module.named_parameters()}
+
+    class Recording(module_class):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            created.append({"module": self, "initial": snapshot(self), "loaded": False})
+
+        def load_state_dict(self, *args, **kwargs):  # the scripts load the targets from the online networks
+            result = super().load_state_dict(*args, **kwargs)
+            entry = next(e for e in created if e["module"] is self)
+            entry.update(initial=snapshot(self), loaded=True)
+            return result
+
+    return Recording
+
+
+def max_change(entry) -> float:
+    return max((p.detach() - entry["initial"][name]).abs().max().item() for name, p in entry["module"].named_parameters())
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_critic_targets_move_before_the_mpc_actor_starts(script, tmp_path, monkeypatch):
+    """CleanRL's cadence: from learning_starts the critic targets are Polyak-averaged every
+    policy_frequency steps, also while the MPC actor (θ) waits for actor_starts."""
+    monkeypatch.chdir(tmp_path)
+    critics = []
+    monkeypatch.setattr(script, "QNetwork", record_initial_parameters(script.QNetwork, critics))
+    result = script.main(script.Args(env="linear_system", seed=3, **WARM_UP))
+    targets = [e for e in critics if e["loaded"]]
+    online = [e for e in critics if not e["loaded"]]
+    assert len(targets) == len(online) == (2 if script is mpc_td3 else 1)
+    for entry in online + targets:
+        assert max_change(entry) > 1e-6, "the critics and their targets learn from learning_starts"
+    for target, critic in zip(targets, online):  # the targets lag the critics (τ = 0.005, 19 updates)
+        lag = max((t - c).abs().max().item() for t, c in zip(target["module"].parameters(), critic["module"].parameters()))
+        assert 0.0 < max_change(target) < lag
+    assert result["theta"] == result["theta_initial"]  # the MPC actor has not moved yet
+    assert result["policy_gradients"] == 0
+
+
+def test_mlp_actor_starts_at_learning_starts(tmp_path, monkeypatch):
+    """CleanRL's MLP actor learns from learning_starts on; actor_starts is for the MPC actor only."""
+    monkeypatch.chdir(tmp_path)
+    actors = []
+    monkeypatch.setattr(mpc_td3, "Actor", record_initial_parameters(mpc_td3.Actor, actors))
+    mpc_td3.main(mpc_td3.Args(env="linear_system", actor="mlp", seed=2, **WARM_UP))
+    (actor,), (target,) = [e for e in actors if not e["loaded"]], [e for e in actors if e["loaded"]]
+    assert max_change(actor) > 1e-4 and max_change(target) > 0.0
 
 
 def test_mlp_actor_baseline_linear_system(tmp_path, monkeypatch):
