@@ -85,7 +85,11 @@ class ParametricOCP:
         h_quadratic_weight, h_terminal_quadratic_weight: optional quadratic slack penalties.
         cost_offset: optional scalar expression of θ and p added undiscounted (e.g. V0).
         N: horizon (number of inputs); gamma: discount factor.
-        p: optional non-learnable parameters, name -> symbolic SX (references, forecasts).
+        p: optional non-learnable parameters, name -> symbolic SX, the same at every stage.
+        p_stage: optional stage-varying non-learnable parameters, name -> column symbol
+            (dim,) (forecasts, references): stage k's stage cost, dynamics and h see the
+            stage-k value, the terminal cost and h_terminal the stage-N value. Values
+            (N+1, dim) are given per solve (MPC.solve(p_stage=...)); θ may multiply them.
     """
 
     def __init__(
@@ -108,6 +112,7 @@ class ParametricOCP:
         N: int = 40,
         gamma: float = 1.0,
         p: Mapping[str, ca.SX] | None = None,
+        p_stage: Mapping[str, ca.SX] | None = None,
     ) -> None:
         _check_symbolic(x, "x")
         _check_symbolic(u, "u")
@@ -121,11 +126,20 @@ class ParametricOCP:
 
         self.theta = dict(theta)
         self.p = dict(p or {})
-        for group, syms in (("theta", self.theta), ("p", self.p)):
+        self.p_stage = dict(p_stage or {})
+        for group, syms in (("theta", self.theta), ("p", self.p), ("p_stage", self.p_stage)):
             for name, sym in syms.items():
                 _check_symbolic(sym, f"{group}[{name!r}]")
+        for name, sym in self.p_stage.items():
+            if sym.size2() != 1:
+                raise ValueError(f"p_stage[{name!r}] must be a column vector symbol (one value per stage "
+                                 f"is given at solve time), got shape {sym.shape}")
         self.theta_flat = ca.vertcat(*[_row_major(s) for s in self.theta.values()]) if self.theta else ca.SX(0, 1)
         self.p_flat = ca.vertcat(*[_row_major(s) for s in self.p.values()]) if self.p else ca.SX(0, 1)
+        self.p_stage_flat = ca.vertcat(*self.p_stage.values()) if self.p_stage else ca.SX(0, 1)
+        self.n_p_stage = self.p_stage_flat.numel()
+        # what one stage's functions see besides x, u, θ: [p; p_stage at that stage]
+        self.p_local = ca.vertcat(self.p_flat, self.p_stage_flat)
 
         self.dynamics = _as_column(dynamics, "dynamics")
         if self.dynamics.numel() != self.nx:
@@ -156,11 +170,11 @@ class ParametricOCP:
             else (h_quadratic_weight if self.nhf == self.nh else None),
             self.nhf, "h_terminal_quadratic_weight")
 
-        allowed_stage = [self.x, self.u, self.theta_flat, self.p_flat]
+        allowed_stage = [self.x, self.u, self.theta_flat, self.p_local]
         self._check_depends_only(self.dynamics, allowed_stage, "dynamics")
         self._check_depends_only(self.stage_cost, allowed_stage, "stage_cost")
         self._check_depends_only(self.h, allowed_stage, "h")
-        allowed_terminal = [self.x, self.theta_flat, self.p_flat]
+        allowed_terminal = [self.x, self.theta_flat, self.p_local]
         self._check_depends_only(self.terminal_cost, allowed_terminal, "terminal_cost")
         self._check_depends_only(self.h_terminal, allowed_terminal, "h_terminal")
         self._check_depends_only(self.cost_offset, [self.theta_flat, self.p_flat], "cost_offset")
@@ -190,7 +204,8 @@ class ParametricOCP:
         known = {s.name() for a in allowed for s in ca.symvar(a)}
         unknown = sorted({s.name() for s in free} - known)
         if unknown:
-            raise ValueError(f"{name} depends on symbols that are neither x, u, θ nor p: {unknown}")
+            raise ValueError(f"{name} depends on symbols that are neither x, u, θ, p nor p_stage "
+                             f"(cost_offset: θ and p only): {unknown}")
 
 
 # --------------------------------------------------------------------------------------
@@ -286,6 +301,9 @@ class MPC:
             "sqp_hpipm" (exact-Hessian SQP whose QPs HPIPM solves by a Riccati recursion); the
             last two fall back to IPOPT on failure when `fallback` is True.
         p0: default values of the non-learnable parameters, name -> array.
+        p_stage0: default values of the stage-varying parameters, name -> array (N+1, dim)
+            (stage k's value in row k; the terminal cost and constraints see row N), or a
+            (dim,) array used at every stage.
         tol: NLP tolerance; max_iter: iteration limit; fallback: retry a failed structured
             solve with IPOPT; solver_options: extra options passed to casadi.nlpsol (plugin
             options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}).
@@ -314,6 +332,7 @@ class MPC:
         solver_options: Mapping[str, Any] | None = None,
         active_set_tol: float = 1e-12,
         jit: bool | None = None,
+        p_stage0: Mapping[str, Any] | None = None,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
@@ -340,6 +359,14 @@ class MPC:
         if missing_p:
             raise ValueError(f"p0 misses values for {sorted(missing_p)}")
         self.p0 = self._flatten(p0, self._p_shapes, None, "p")
+        self._p_stage_dims = {n: s.numel() for n, s in ocp.p_stage.items()}
+        self.p_stage_names = [e for n, d in self._p_stage_dims.items() for e in _entry_names(n, (d, 1))]
+        self.n_p_stage = len(self.p_stage_names)
+        p_stage0 = dict(p_stage0 or {})
+        missing_ps = set(self._p_stage_dims) - set(p_stage0)
+        if missing_ps:
+            raise ValueError(f"p_stage0 misses values for {sorted(missing_ps)}")
+        self.p_stage0 = self._parse_p_stage(p_stage0, np.zeros((self.N + 1, self.n_p_stage)))
 
         self._problems = {"V": _Transcription(ocp, with_action=False), "Q": _Transcription(ocp, with_action=True)}
         self._solvers: dict[tuple[str, str, bool], ca.Function] = {}
@@ -393,6 +420,49 @@ class MPC:
     def _parse_p(self, p: Any) -> np.ndarray:
         """p as given to solve (None, flat (n_p,) or partial dict) -> flat copy."""
         return self._parse_group(p, self._p_shapes, self.p0, "p")
+
+    def _parse_p_stage(self, value: Any, default: np.ndarray | None = None) -> np.ndarray:
+        """Stage-varying parameters as given to solve -> array (N+1, n_p_stage), row k = stage k.
+
+        value: None (self.p_stage0), an array (N+1, n_p_stage) laid out as
+        mpc.p_stage_names, or a dict name -> (N+1, dim) / (N+1,) / (dim,) overriding the
+        default for those names ((dim,): the same value at every stage)."""
+        base = self.p_stage0 if default is None else default
+        if value is None:
+            return base.copy()
+        rows = self.N + 1
+        if isinstance(value, Mapping):
+            unknown = sorted(set(value) - set(self._p_stage_dims))
+            if unknown:
+                raise ValueError(f"unknown p_stage names {unknown}; known: {list(self._p_stage_dims)}")
+            out, col = base.copy(), 0
+            for name, dim in self._p_stage_dims.items():
+                if name in value:
+                    arr = np.asarray(value[name], dtype=float)
+                    if arr.shape == (dim,):
+                        arr = np.tile(arr, (rows, 1))
+                    elif arr.shape == (rows,) and dim == 1:
+                        arr = arr.reshape(rows, 1)
+                    if arr.shape != (rows, dim):
+                        raise ValueError(f"p_stage[{name!r}] has shape {np.shape(value[name])}, expected "
+                                         f"(N+1, {dim}) = ({rows}, {dim}), ({rows},) if dim is 1, or ({dim},)")
+                    out[:, col:col + dim] = arr
+                col += dim
+        else:
+            out = np.asarray(value, dtype=float)
+            if out.shape != (rows, self.n_p_stage):
+                raise ValueError(f"p_stage has shape {out.shape}, expected (N+1, n_p_stage) = "
+                                 f"({rows}, {self.n_p_stage}) laid out as mpc.p_stage_names")
+        if not np.all(np.isfinite(out)):
+            raise ValueError("p_stage contains NaN or inf")
+        return out.copy()
+
+    @staticmethod
+    def shift_stage_values(p_stage: np.ndarray) -> np.ndarray:
+        """Stage values (N+1, n) moved one stage forward, the last row repeated: the stage
+        parameters of the next closed-loop step when no newer forecast exists."""
+        p_stage = np.asarray(p_stage, dtype=float)
+        return np.concatenate([p_stage[1:], p_stage[-1:]], axis=0)
 
     def _parse_group(self, value: Any, shapes: dict, default: np.ndarray, group: str) -> np.ndarray:
         if value is None:
@@ -462,14 +532,15 @@ class MPC:
     # ---- solving -----------------------------------------------------------------------
 
     def solve(self, s: Any, theta: Any = None, action: Any = None, p: Any = None,
-              warm_start: Solution | None = None) -> Solution:
+              warm_start: Solution | None = None, p_stage: Any = None) -> Solution:
         """Solve the V-problem (action None) or the Q-problem (u0 = action) at state s.
 
         Args:
             s: state (nx,). theta: None (self.theta), flat (n_theta,) or dict (partial dicts
             override self.theta). action: None or (nu,) within the input bounds. p: None
             (self.p0), flat (n_p,) or dict. warm_start: a previous Solution (V or Q, e.g.
-            from `shift`) whose primal and dual values start the solver.
+            from `shift`) whose primal and dual values start the solver. p_stage: None
+            (self.p_stage0), (N+1, n_p_stage) or dict (see `_parse_p_stage`).
 
         Returns a Solution. A failed solve returns success=False with u0 clipped into the
         input bounds (from the last iterate, else the warm start, else the bound midpoint);
@@ -487,7 +558,7 @@ class MPC:
             a = np.clip(a, self.ocp.u_lb, self.ocp.u_ub)
         if warm_start is not None and not isinstance(warm_start, Solution):
             raise TypeError("warm_start must be a Solution returned by MPC.solve or MPC.shift")
-        P = np.concatenate([s, a, theta_vec, p_vec])
+        P = np.concatenate([s, a, theta_vec, p_vec, self._parse_p_stage(p_stage).ravel()])
         sol = self._solve_nlp(kind, self.solver, P, warm_start)
         if not sol.success and self.fallback and self.solver != "ipopt":
             retry = self._solve_nlp(kind, "ipopt", P, warm_start)
@@ -591,11 +662,13 @@ class MPC:
                                    u0=np.clip(w[prob.idx_u[0]], self.ocp.u_lb, self.ocp.u_ub), _kkt=None, g=None)
 
     def solve_batch(self, S: Any, theta: Any = None, actions: Any = None, p: Any = None,
-                    warm_starts: Sequence[Solution | None] | None = None, workers: int = 1) -> list[Solution]:
+                    warm_starts: Sequence[Solution | None] | None = None, workers: int = 1,
+                    p_stage: Any = None) -> list[Solution]:
         """Solve for each row of S (B, nx); results equal sequential `solve` calls.
 
         actions: None or (B, nu) (Q-problems); theta, p: one value for all, or per-sample
-        arrays (B, n_theta) / (B, n_p); warm_starts: None or a list of B Solutions/None.
+        arrays (B, n_theta) / (B, n_p); p_stage: one value for all (as in `solve`) or
+        per-sample (B, N+1, n_p_stage); warm_starts: None or a list of B Solutions/None.
         workers > 1 spreads the solves over that many forked worker processes (kept alive
         between calls).
         """
@@ -629,7 +702,15 @@ class MPC:
             warm_starts = [None] * B
         if len(warm_starts) != B:
             raise ValueError(f"warm_starts has {len(warm_starts)} entries, expected {B}")
-        jobs = list(zip(S, thetas, acts, ps, warm_starts))
+        if p_stage is not None and not isinstance(p_stage, Mapping) and np.ndim(p_stage) == 3:
+            p_stage = np.asarray(p_stage, dtype=float)
+            if p_stage.shape != (B, self.N + 1, self.n_p_stage):
+                raise ValueError(f"p_stage has shape {p_stage.shape}, expected (B, N+1, n_p_stage) = "
+                                 f"({B}, {self.N + 1}, {self.n_p_stage})")
+            p_stages = [self._parse_p_stage(row) for row in p_stage]
+        else:
+            p_stages = [self._parse_p_stage(p_stage)] * B
+        jobs = list(zip(S, thetas, acts, ps, warm_starts, p_stages))
         if workers <= 1 or B == 1:
             return [self.solve(*job) for job in jobs]
         pool = self._worker_pool(workers)
@@ -661,7 +742,8 @@ class MPC:
         return self._problems[kind]
 
     def lagrangian_gradient(self, sol: Solution) -> np.ndarray:
-        """∇_P L at the solution, (nx + nu + n_theta + n_p,), laid out as P = [s, a, θ, p].
+        """∇_P L at the solution, (nx + nu + n_theta + n_p + (N+1)·n_p_stage,), laid out as
+        P = [s, a, θ, p, p_stage (stage-major)].
 
         Its parts are ∂V/∂s (or ∂Q/∂s), ∂Q/∂a (zero for a V-solution), ∇θV (or ∇θQ) and the
         derivative w.r.t. p. Zeros for a failed solve.
@@ -882,7 +964,7 @@ class MPCLayer(torch.nn.Module):
 
     Each call takes optional `theta` (a tensor (n_theta,) to use instead of layer.theta, e.g.
     a transformed or target parameter; gradients flow into it), `warm_starts` (list of
-    Solutions) and `p`. After a call, `last_solutions` holds the Solutions and `n_failed`
+    Solutions), `p` and `p_stage` (as in MPC.solve_batch). After a call, `last_solutions` holds the Solutions and `n_failed`
     counts the failed solves: their actions are clipped fallbacks, their values 0, and
     their gradients zero. After a policy backward, `n_degenerate` counts the gradients
     whose KKT system was singular or ill-conditioned (regularized best effort, see
@@ -899,11 +981,13 @@ class MPCLayer(torch.nn.Module):
         self.last_solve_time = 0.0
         self.last_sensitivity_time = 0.0
 
-    def _solve(self, obs: torch.Tensor, theta: torch.Tensor, act: torch.Tensor | None, warm_starts, p) -> list[Solution]:
+    def _solve(self, obs: torch.Tensor, theta: torch.Tensor, act: torch.Tensor | None, warm_starts,
+               params: tuple) -> list[Solution]:
+        p, p_stage = params
         S = obs.detach().cpu().numpy().astype(float)
         A = None if act is None else act.detach().cpu().numpy().astype(float)
         t0 = time.perf_counter()
-        sols = self.mpc.solve_batch(S, theta=theta.detach().cpu().numpy(), actions=A, p=p,
+        sols = self.mpc.solve_batch(S, theta=theta.detach().cpu().numpy(), actions=A, p=p, p_stage=p_stage,
                                     warm_starts=warm_starts, workers=self.workers)
         self.last_solve_time = time.perf_counter() - t0
         self.last_solutions = sols
@@ -915,21 +999,23 @@ class MPCLayer(torch.nn.Module):
         x = torch.as_tensor(x, dtype=torch.float64)
         return (x.unsqueeze(0), True) if x.ndim == 1 else (x, False)
 
-    def forward(self, obs: torch.Tensor, theta: torch.Tensor | None = None, warm_starts=None, p=None) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, theta: torch.Tensor | None = None, warm_starts=None, p=None,
+                p_stage=None) -> torch.Tensor:
         obs, single = self._batch(obs)
-        a = _PolicyFunction.apply(self.theta if theta is None else theta, obs, self, warm_starts, p)
+        a = _PolicyFunction.apply(self.theta if theta is None else theta, obs, self, warm_starts, (p, p_stage))
         return a[0] if single else a
 
     def q_value(self, obs: torch.Tensor, act: torch.Tensor, theta: torch.Tensor | None = None,
-                warm_starts=None, p=None) -> torch.Tensor:
+                warm_starts=None, p=None, p_stage=None) -> torch.Tensor:
         obs, single = self._batch(obs)
         act, _ = self._batch(act)
-        q = _ValueFunction.apply(self.theta if theta is None else theta, obs, act, self, warm_starts, p)
+        q = _ValueFunction.apply(self.theta if theta is None else theta, obs, act, self, warm_starts, (p, p_stage))
         return q[0] if single else q
 
-    def value(self, obs: torch.Tensor, theta: torch.Tensor | None = None, warm_starts=None, p=None) -> torch.Tensor:
+    def value(self, obs: torch.Tensor, theta: torch.Tensor | None = None, warm_starts=None, p=None,
+              p_stage=None) -> torch.Tensor:
         obs, single = self._batch(obs)
-        v = _ValueFunction.apply(self.theta if theta is None else theta, obs, None, self, warm_starts, p)
+        v = _ValueFunction.apply(self.theta if theta is None else theta, obs, None, self, warm_starts, (p, p_stage))
         return v[0] if single else v
 
 
@@ -978,10 +1064,11 @@ class _Transcription:
     def __init__(self, ocp: ParametricOCP, with_action: bool) -> None:
         nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
         s, a = ca.SX.sym("s", nx), ca.SX.sym("a", nu)
-        self.P = ca.vertcat(s, a, ocp.theta_flat, ocp.p_flat)
-        stage_fn = ca.Function("stage", [ocp.x, ocp.u, ocp.theta_flat, ocp.p_flat],
+        p_stage = ca.SX.sym("p_stage", ocp.n_p_stage, N + 1)  # column k: stage k's values
+        self.P = ca.vertcat(s, a, ocp.theta_flat, ocp.p_flat, ca.vec(p_stage))
+        stage_fn = ca.Function("stage", [ocp.x, ocp.u, ocp.theta_flat, ocp.p_local],
                                [ocp.dynamics, ocp.stage_cost, ocp.h])
-        term_fn = ca.Function("terminal", [ocp.x, ocp.theta_flat, ocp.p_flat], [ocp.terminal_cost, ocp.h_terminal])
+        term_fn = ca.Function("terminal", [ocp.x, ocp.theta_flat, ocp.p_local], [ocp.terminal_cost, ocp.h_terminal])
 
         xs = [ca.SX.sym(f"x_{k}", nx) for k in range(N + 1)]
         us = [ca.SX.sym(f"u_{k}", nu) for k in range(N)]
@@ -1014,7 +1101,7 @@ class _Transcription:
             u_lb, u_ub = (np.full(nu, -np.inf), np.full(nu, np.inf)) if (with_action and k == 0) else (ocp.u_lb, ocp.u_ub)
             self.idx_u.append(add_var(us[k], u_lb, u_ub))
             self.idx_sig.append(add_var(sig[k], np.zeros(nh), np.full(nh, np.inf)))
-            f_k, l_k, h_k = stage_fn(xs[k], us[k], th, pp)
+            f_k, l_k, h_k = stage_fn(xs[k], us[k], th, ca.vertcat(pp, p_stage[:, k]))
             self.idx_gap.append(add_con(xs[k + 1] - f_k, np.zeros(nx), np.zeros(nx)))
             ng_gap = ng
             if k == 0:
@@ -1026,7 +1113,7 @@ class _Transcription:
             objective += ocp.gamma**k * (l_k + ocp.slack_penalty(sig[k]))
         self.idx_x.append(add_var(xs[N], np.full(nx, -np.inf), np.full(nx, np.inf)))
         self.idx_sigN = add_var(sigN, np.zeros(nhf), np.full(nhf, np.inf))
-        vf, hf = term_fn(xs[N], th, pp)
+        vf, hf = term_fn(xs[N], th, ca.vertcat(pp, p_stage[:, N]))
         ng_before = ng
         self.idx_hN = add_con(hf - sigN, np.full(nhf, -np.inf), np.zeros(nhf))
         stage_nx.append(nx), stage_nu.append(nhf), stage_ng.append(ng - ng_before)
@@ -1053,6 +1140,8 @@ class _Transcription:
             "lagrangian_gradient_w", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.w)])
         self.constraints = ca.Function("constraints", [self.w, self.P], [self.g, self.f])
         self.theta_in_P = slice(nx + nu, nx + nu + ocp.theta_flat.numel())
+        self.p_in_P = slice(self.theta_in_P.stop, self.theta_in_P.stop + ocp.p_flat.numel())
+        self.p_stage_in_P = slice(self.p_in_P.stop, self.P.numel())  # stage-major: [p_stage_0; ...; p_stage_N]
         self.ocp = ocp
         self._stage_kkt: dict[Any, _StageKKT] = {}
 
@@ -1093,7 +1182,7 @@ class _StageKKT:
 
     def __init__(self, ocp: ParametricOCP, prob: _Transcription, jit: bool) -> None:
         nx, nu, nh, nhf, N = ocp.nx, ocp.nu, ocp.nh, ocp.nhf, ocp.N
-        th, pp = ocp.theta_flat, ocp.p_flat
+        th, pp = ocp.theta_flat, ocp.p_local  # pp: [p; p_stage_k] of the stage
         sig, sigN = ca.SX.sym("sigma", nh), ca.SX.sym("sigma_N", nhf)
         lam, lamN = ca.SX.sym("lam", nx + nh), ca.SX.sym("lam_N", nhf)
         c = ca.SX.sym("discount")
@@ -1121,7 +1210,8 @@ class _StageKKT:
         self.terminal, self.terminal_adj = terminal, terminal_adj
         self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
         self.discountN = ocp.gamma**N
-        self.theta_in_P, self.p_in_P = prob.theta_in_P, slice(prob.theta_in_P.stop, None)
+        self.theta_in_P, self.p_in_P, self.p_stage_in_P = prob.theta_in_P, prob.p_in_P, prob.p_stage_in_P
+        self.n_p_stage = ocp.n_p_stage
         self._n_P = prob.P.numel()
 
         nw, ng = prob.nw, prob.ng
@@ -1180,11 +1270,11 @@ class _StageKKT:
         nz, N, nw = self.nz, self.var_idx.shape[1], self.nw
         x, p = ca.MX.sym("x", nw), ca.MX.sym("p", self._n_P)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n - nw)
-        th, pp = p[self.theta_in_P.start:self.theta_in_P.stop], p[self.p_in_P.start:]
+        th, PL = self._split_P_symbolic(p)
         Z = ca.reshape(x[self.var_idx.ravel(order="F").tolist()], nz, N)
         LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], self.con_idx.shape[0], N)
-        Hv, _ = self.stage_map(Z, LAM, th, pp, lam_f * ca.DM(self.discount))
-        HNv, _ = self.terminal(x[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()], th, pp,
+        Hv, _ = self.stage_map(Z, LAM, th, PL[:, :N], lam_f * ca.DM(self.discount))
+        HNv, _ = self.terminal(x[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()], th, PL[:, N],
                                lam_f * self.discountN)
         values = ca.vertcat(ca.vec(Hv), HNv)
         hi, hj = self.H_ij
@@ -1248,7 +1338,7 @@ class _StageKKT:
         n_rho, nu = nr + nh, self.idx_u0.size
         w, lam_g, P = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P)
         mask, V = ca.MX.sym("mask", self.n), ca.MX.sym("V", nu, m)
-        th, pp = P[self.theta_in_P.start:self.theta_in_P.stop], P[self.p_in_P.start:]
+        th, PL = self._split_P_symbolic(P)
         var_f, con_f = self.var_idx.ravel(order="F").tolist(), (self.nw + self.con_idx).ravel(order="F").tolist()
         Z = ca.reshape(w[var_f], nz, N)
         LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], nx + nh, N)
@@ -1256,11 +1346,11 @@ class _StageKKT:
         zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
         mzN, mcN = mask[self.varN_idx.tolist()], mask[(self.nw + self.conN_idx).tolist()]
         disc = ca.DM(self.discount)
-        PN, GFN = terminal(zN, lamN, th, pp, self.discountN, mzN, mcN)
+        PN, GFN = terminal(zN, lamN, th, PL[:, N], self.discountN, mzN, mcN)
         # Backward recursion, unrolled (CasADi's mapaccum costs tens of µs per step here).
         P_next, steps = PN, [None] * N
         for k in range(N - 1, -1, -1):
-            steps[k] = backward(Z[:, k], LAM[:, k], th, pp, disc[0, k], MZ[:, k], MC[:, k], P_next)
+            steps[k] = backward(Z[:, k], LAM[:, k], th, PL[:, k], disc[0, k], MZ[:, k], MC[:, k], P_next)
             P_next = steps[k][0]
         x, P_k, GF_k, Ginv_k = ca.SX.sym("x", nx, m), ca.SX.sym("P", nx, nx), ca.SX.sym("GF", n_rho, nx), \
             ca.SX.sym("Ginv", n_rho, n_rho)
@@ -1284,10 +1374,10 @@ class _StageKKT:
         rhoN = -GFN @ xN
         rep = [k for k in range(N) for _ in range(m)]
         adj = adjoint.map(N * m)(
-            Z[:, rep], LAM[:, rep], th, pp, disc[:, rep], ca.vertcat(X, RHO[:nr, :]),
+            Z[:, rep], LAM[:, rep], th, PL[:, rep], disc[:, rep], ca.vertcat(X, RHO[:nr, :]),
             ca.vertcat(LAM_next, RHO[nr:, :]))
         grad = ca.horzcat(*[ca.sum2(adj[:, [k * m + j for k in range(N)]]) for j in range(m)])
-        gradN = ca.horzcat(*[adjointN(zN, lamN, th, pp, self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
+        gradN = ca.horzcat(*[adjointN(zN, lamN, th, PL[:, N], self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
                                       rhoN[self.nzN - nx:, j]) for j in range(m)])
         # -yᵀ∂F/∂θ, and the multiplier of x_0 = s, which is yᵀ∂F/∂s (x_0 - s = 0 is the only row with s)
         fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [-(grad + gradN), lam0])
@@ -1295,13 +1385,25 @@ class _StageKKT:
         return fn
 
     def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return P[self.theta_in_P], P[self.p_in_P]
+        """(θ, PL) from P: PL (n_p + n_p_stage, N + 1), column k = [p; p_stage_k] of stage k."""
+        N = self.var_idx.shape[1]
+        p = P[self.p_in_P]
+        p_stage = P[self.p_stage_in_P].reshape(N + 1, self.n_p_stage).T
+        return P[self.theta_in_P], np.vstack([np.tile(p[:, None], (1, N + 1)), p_stage])
+
+    def _split_P_symbolic(self, P: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """_split_P for a symbolic P (MX)."""
+        N = self.var_idx.shape[1]
+        p = P[self.p_in_P.start:self.p_in_P.stop]
+        p_stage = ca.reshape(P[self.p_stage_in_P.start:self.p_stage_in_P.stop], self.n_p_stage, N + 1)
+        return P[self.theta_in_P.start:self.theta_in_P.stop], ca.vertcat(ca.repmat(p, 1, N + 1), p_stage)
 
     def blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
         """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
-        th, pp = self._split_P(P)
-        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, pp, self.discount)
-        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN)
+        th, PL = self._split_P(P)
+        N = self.var_idx.shape[1]
+        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, PL[:, :N], self.discount)
+        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN)
         return np.asarray(Hv), np.asarray(Jv), np.asarray(HNv).ravel(), np.asarray(JNv).ravel()
 
     def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
@@ -1316,18 +1418,18 @@ class _StageKKT:
     def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), one
         mapped call over the stages and columns."""
-        th, pp = self._split_P(P)
+        th, PL = self._split_P(P)
         N, m = self.var_idx.shape[1], Y.shape[1]
         if m not in self._adjoint_maps:
             self._adjoint_maps[m] = self.stage_adj.map(N * m)
         Y_w, Y_l = Y[:self.nw], Y[self.nw:]
         out = self._adjoint_maps[m](
-            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)), th, pp,
+            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)), th, np.tile(PL[:, :N], (1, m)),
             np.tile(self.discount, (1, m)), np.hstack([Y_w[self.var_idx, j] for j in range(m)]),
             np.hstack([Y_l[self.con_idx, j] for j in range(m)]))
         grad = np.asarray(out).reshape(-1, m, N).sum(axis=2)
         for j in range(m):
-            grad[:, j] += np.asarray(self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, pp, self.discountN,
+            grad[:, j] += np.asarray(self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN,
                                                        Y_w[self.varN_idx, j], Y_l[self.conN_idx, j])).ravel()
         return grad
 
@@ -1547,8 +1649,8 @@ class _PolicyFunction(torch.autograd.Function):
     """a = π_θ(obs); backward: (grad_θ, grad_obs_b) = Σ_b / per b of policy_vjps(sol_b, grad_a_b)."""
 
     @staticmethod
-    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, layer: "MPCLayer", warm_starts, p):
-        sols = layer._solve(obs, theta, None, warm_starts, p)
+    def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, layer: "MPCLayer", warm_starts, params):
+        sols = layer._solve(obs, theta, None, warm_starts, params)
         ctx.layer, ctx.sols = layer, sols
         return torch.as_tensor(np.stack([s.u0 for s in sols]), dtype=torch.float64)
 
@@ -1572,8 +1674,8 @@ class _ValueFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, theta: torch.Tensor, obs: torch.Tensor, act: torch.Tensor | None, layer: "MPCLayer",
-                warm_starts, p):
-        sols = layer._solve(obs, theta, act, warm_starts, p)
+                warm_starts, params):
+        sols = layer._solve(obs, theta, act, warm_starts, params)
         ctx.layer, ctx.sols, ctx.has_action = layer, sols, act is not None
         return torch.as_tensor(np.array([s.value if s.success else 0.0 for s in sols]), dtype=torch.float64)
 
