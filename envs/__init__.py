@@ -17,6 +17,7 @@ import gymnasium
 TASKS = {
     "linear_system": ("envs.linear_system", "LinearSystemEnv"),
     "chain_mass": ("envs.chain_mass", "ChainMassEnv"),
+    "hvac": ("envs.hvac", "HvacEnv"),
 }
 
 
