@@ -18,6 +18,7 @@ TASKS = {
     "linear_system": ("envs.linear_system", "LinearSystemEnv"),
     "chain_mass": ("envs.chain_mass", "ChainMassEnv"),
     "hvac": ("envs.hvac", "HvacEnv"),
+    "cartpole": ("envs.cartpole", "CartpoleEnv"),
 }
 
 
