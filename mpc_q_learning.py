@@ -94,6 +94,7 @@ import envs
 from mpc_core import MPC, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
 
 # Per-env defaults used when the corresponding Args field is None.
 ENV_DEFAULTS = {
@@ -333,12 +334,30 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     return [episodes_png, training_png]
 
 
+def load_model(path: str) -> dict:
+    """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
+    run code is rejected, not executed). Any other file exits with one line naming the problem."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: --load-model {path}: no such file")
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: --load-model {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
+    script = saved.get("script") if isinstance(saved, dict) else None
+    if script != SCRIPT:
+        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: --load-model {path}: not a model of {SCRIPT}.py, {origin}")
+    if not isinstance(saved.get("theta"), dict):
+        raise SystemExit(f"error: --load-model {path}: a {SCRIPT}.py model without θ")
+    return saved
+
+
 def main(args: Args) -> dict:
+    saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
-    if args.env not in ENV_DEFAULTS:
-        raise ValueError(f"unknown env {args.env!r}; known envs: {', '.join(ENV_DEFAULTS)}")
     defaults = ENV_DEFAULTS[args.env]
-    horizon = args.horizon or defaults["horizon"]
+    horizon = args.horizon if args.horizon is not None else defaults["horizon"]
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
     learn = args.learn or defaults["learn"]
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -364,10 +383,9 @@ def main(args: Args) -> dict:
     mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
     env = envs.make_env(args.env, **env_kwargs)
     mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
-    if args.load_model:
-        saved = torch.load(args.load_model, weights_only=False)
+    if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
-            raise ValueError(f"{args.load_model} holds θ entries {list(saved['theta'])}, the MPC has {mpc.theta_names}")
+            raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
     a_low, a_high = env.action_space.low, env.action_space.high
 
@@ -487,7 +505,8 @@ def main(args: Args) -> dict:
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        torch.save({"theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": hyperparameters}, model_path)
+        plain = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain}, model_path)
         print(f"model saved to {model_path}")
     figures = []
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn

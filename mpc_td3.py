@@ -26,9 +26,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import random
+import sys
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -53,6 +54,7 @@ THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
 TOTAL_TIMESTEPS = {"chain_mass": 6000, "linear_system": 3000}
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 
 
 @dataclass
@@ -322,9 +324,38 @@ def build_actor(args: Args, env):
     return actor, TargetMPCActor(actor)
 
 
+def save_model(path: str, args: Args, actor, **critics):
+    """θ (by name), the args and the state dicts; only tensors and plain values (dict, list, str,
+    float, int, bool, None), so that load_model can read it with torch.load(weights_only=True)."""
+    plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(args).items()}
+    torch.save({"script": SCRIPT, "args": plain_args, "theta": theta_by_name(actor), "actor": actor.state_dict(),
+                **{name: critic.state_dict() for name, critic in critics.items()}}, path)
+
+
+def load_model(path: str) -> dict:
+    """A model saved by this script's save_model, read with weights_only=True (a pickle that would
+    run code is rejected, not executed). Any other file exits with one line naming the problem."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: --eval-model {path}: no such file")
+    try:
+        checkpoint = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: --eval-model {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
+    script = checkpoint.get("script") if isinstance(checkpoint, dict) else None
+    if script != SCRIPT:
+        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: --eval-model {path}: not a model of {SCRIPT}.py, {origin}")
+    unknown = set(checkpoint.get("args", {})) - {f.name for f in fields(Args)}
+    if unknown or not {"args", "theta", "actor"} <= set(checkpoint):
+        raise SystemExit(f"error: --eval-model {path}: a {SCRIPT}.py model of another version (unknown args {sorted(unknown)})")
+    return checkpoint
+
+
 def evaluate_saved_model(args: Args):
-    checkpoint = torch.load(args.eval_model, weights_only=False)
-    saved = Args(**{**checkpoint["args"], "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
+    checkpoint = load_model(args.eval_model)
+    saved_args = {key: tuple(value) if isinstance(value, list) else value for key, value in checkpoint["args"].items()}
+    saved = Args(**{**saved_args, "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
     if isinstance(actor, MPCActor):
@@ -559,8 +590,7 @@ def main(args: Args):
     wall_time = time.time() - start_time
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "theta": theta_by_name(actor), "actor": actor.state_dict(),
-                    "qf1": qf1.state_dict(), "qf2": qf2.state_dict()}, model_path)
+        save_model(model_path, args, actor, qf1=qf1, qf2=qf2)
         print(f"model saved to {model_path}")
     steps = max(args.total_timesteps, 1)
     per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
