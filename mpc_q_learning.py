@@ -79,6 +79,7 @@ import csv
 import random
 import re
 import shutil
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -110,7 +111,7 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment (env disturbances, exploration noise, replay sampling)"""
-    env: str = "linear_system"
+    env: Literal["linear_system", "chain_mass"] = "linear_system"
     """the task: linear_system (the paper's case study) or chain_mass"""
     n_mass: int = 3
     """chain_mass only: number of balls"""
@@ -123,8 +124,8 @@ class Args:
     authors' env does (--no-cost-at-successor: L(s, a), the MDP as the paper writes it)"""
     horizon: int | None = None
     """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
-    solver: str = "ipopt"
-    """NLP solver of the MPC: ipopt or fatrop"""
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    """NLP solver of the MPC"""
     learn: tuple[str, ...] | None = None
     """learnable θ blocks passed to the env's make_mpc (None: V0 b f A B for linear_system,
     Q R k l d for chain_mass)"""
@@ -353,7 +354,37 @@ def load_model(path: str) -> dict:
     return saved
 
 
+def validate(args: Args) -> None:
+    """Checks the arguments before anything is created: exits with one line naming the first bad
+    argument and its allowed range. Warns (one line) when replay never reaches learning_starts."""
+    checks = [
+        ("--seed", args.seed >= 0, "≥ 0"),
+        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
+        ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
+        ("--gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+        ("--total-episodes", args.total_episodes >= 0, "≥ 0"),
+        ("--episode-length", args.episode_length >= 1, "≥ 1"),
+        ("--learning-rate", args.learning_rate is None or args.learning_rate > 0, "> 0"),
+        ("--max-grad-norm", args.max_grad_norm >= 0, "≥ 0 (0: no clipping)"),
+        ("--buffer-size", args.buffer_size >= 0, "≥ 0 (0: no replay)"),
+        ("--batch-size", args.batch_size >= 1, "≥ 1"),
+        ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
+        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        ("--exploration-noise-final", args.exploration_noise_final is None or args.exploration_noise_final >= 0, "≥ 0"),
+        ("--exploration-fraction", 0 <= args.exploration_fraction <= 1, "in [0, 1]"),
+    ]
+    for flag, ok, allowed in checks:
+        if not ok:
+            raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
+    if args.total_episodes == 0 and not args.final_eval:
+        raise SystemExit("error: --total-episodes 0 with --no-final-eval runs nothing (give episodes or keep the final evaluation)")
+    if args.buffer_size > 0 and args.total_episodes * args.episode_length <= args.learning_starts:
+        print(f"warning: --total-episodes {args.total_episodes} × --episode-length {args.episode_length} ≤ "
+              f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
+
+
 def main(args: Args) -> dict:
+    validate(args)
     saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
     defaults = ENV_DEFAULTS[args.env]

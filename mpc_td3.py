@@ -76,9 +76,9 @@ class Args:
     horizon: int = 10
     """MPC horizon N"""
     learn: tuple[str, ...] | None = None
-    """learnable θ groups passed to envs.make_mpc (default: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
+    """learnable θ groups passed to envs.make_mpc (None: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
     solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
-    """NLP solver of the MPC (default: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
+    """NLP solver of the MPC (None: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -94,11 +94,11 @@ class Args:
 
     # Algorithm specific arguments
     total_timesteps: int | None = None
-    """total timesteps of the experiments (default: TOTAL_TIMESTEPS of the env)"""
+    """total timesteps of the experiments (None: the env's budget, 6000 on chain_mass, 3000 on linear_system)"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
-    """the learning rate of the MPC actor's raw θ (default: THETA_LR of the env)"""
+    """the learning rate of the MPC actor's raw θ (None: the env's, 1e-3 on chain_mass, 1e-4 on linear_system)"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float = 0.9
@@ -368,7 +368,54 @@ def evaluate_saved_model(args: Args):
     return {"eval_return": eval_return, "eval_violation": eval_violation, "theta": theta_by_name(actor)}
 
 
+def validate(args: Args):
+    """Checks the arguments before anything is created: exits with one line naming the first bad
+    argument and its allowed range. Warns (one line) when the run is too short for the actor to learn."""
+    checks = [
+        ("--seed", args.seed >= 0, "≥ 0"),
+        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
+        ("--horizon", args.horizon >= 1, "≥ 1"),
+        ("--mpc-tol", args.mpc_tol > 0, "> 0"),
+        ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
+        ("--workers", args.workers >= 1, "≥ 1"),
+        ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
+        ("--learning-rate", args.learning_rate > 0, "> 0"),
+        ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
+        ("--buffer-size", args.buffer_size >= 1, "≥ 1"),
+        ("--gamma", 0 <= args.gamma <= 1, "in [0, 1]"),
+        ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
+        ("--batch-size", args.batch_size >= 1, "≥ 1"),
+        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
+        ("--actor-starts", args.actor_starts >= 0, "≥ 0"),
+        ("--policy-frequency", args.policy_frequency >= 1, "≥ 1"),
+        ("--target-policy-noise", args.target_policy_noise >= 0, "≥ 0"),
+        ("--noise-clip", args.noise_clip >= 0, "≥ 0"),
+        ("--reward-scale", args.reward_scale > 0, "> 0"),
+        ("--eval-frequency", args.eval_frequency >= 1, "≥ 1"),
+        ("--eval-episodes", args.eval_episodes >= 1, "≥ 1"),
+    ]
+    for flag, ok, allowed in checks:
+        if not ok:
+            raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
+    for bound in args.theta_bounds:
+        name, _, values = bound.partition("=")
+        try:
+            lo, hi = (float(v) for v in values.split(","))
+        except ValueError:
+            lo = hi = float("nan")
+        if not name or not lo <= hi:
+            raise SystemExit(f"error: --theta-bounds {bound!r} must read name=lo,hi with lo ≤ hi (e.g. l=0.02,0.06)")
+    total = TOTAL_TIMESTEPS[args.env] if args.total_timesteps is None else args.total_timesteps
+    starts, flag = (max(args.actor_starts, args.learning_starts), "--actor-starts") if args.actor == "mpc" \
+        else (args.learning_starts, "--learning-starts")
+    if args.eval_model is None and 0 < total <= starts + 1:  # the actor updates at steps > starts
+        print(f"warning: --total-timesteps {total} ≤ {flag} {starts} + 1: the {args.actor.upper()} actor is never "
+              f"updated, the run evaluates its initial policy", file=sys.stderr)
+
+
 def main(args: Args):
+    validate(args)  # before anything is created
     if args.eval_model is not None:
         return evaluate_saved_model(args)
     if args.theta_lr is None:

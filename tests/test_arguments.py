@@ -1,0 +1,120 @@
+"""Bad arguments exit non-zero with one line naming the argument and its allowed range, before
+anything (run folder, solvers, writer) is created; choices are checked by tyro; a too short budget
+warns; --help shows the per-env defaults."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tyro
+
+import mpc_ddpg
+import mpc_q_learning
+import mpc_td3
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TD3_DDPG_BAD = [
+    (["--batch-size", "0"], "--batch-size must be ≥ 1, got 0"),
+    (["--total-timesteps", "-5"], "--total-timesteps must be ≥ 0, got -5"),
+    (["--learning-rate", "-0.001"], "--learning-rate must be > 0"),
+    (["--theta-lr", "-1"], "--theta-lr must be > 0"),
+    (["--horizon", "0"], "--horizon must be ≥ 1"),
+    (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+    (["--tau", "0"], "--tau must be in (0, 1]"),
+    (["--buffer-size", "0"], "--buffer-size must be ≥ 1"),
+    (["--policy-frequency", "0"], "--policy-frequency must be ≥ 1"),
+    (["--eval-frequency", "0"], "--eval-frequency must be ≥ 1"),
+    (["--eval-episodes", "0"], "--eval-episodes must be ≥ 1"),
+    (["--learning-starts", "-1"], "--learning-starts must be ≥ 0"),
+    (["--n-mass", "2"], "--n-mass must be ≥ 3"),
+    (["--exploration-noise", "-0.1"], "--exploration-noise must be ≥ 0"),
+    (["--theta-bounds", "l=0.06,0.02"], "--theta-bounds 'l=0.06,0.02' must read name=lo,hi with lo ≤ hi"),
+]
+Q_LEARNING_BAD = [
+    (["--horizon", "0"], "--horizon must be ≥ 1, got 0"),
+    (["--learning-rate", "-1e-4"], "--learning-rate must be > 0"),
+    (["--total-episodes", "-1"], "--total-episodes must be ≥ 0"),
+    (["--episode-length", "0"], "--episode-length must be ≥ 1"),
+    (["--gamma", "0"], "--gamma must be in (0, 1]"),
+    (["--batch-size", "0"], "--batch-size must be ≥ 1"),
+    (["--buffer-size", "-1"], "--buffer-size must be ≥ 0"),
+    (["--max-grad-norm", "-1"], "--max-grad-norm must be ≥ 0"),
+    (["--exploration-fraction", "2"], "--exploration-fraction must be in [0, 1]"),
+]
+CASES = ([(mpc_td3, argv, msg) for argv, msg in TD3_DDPG_BAD + [(["--target-policy-noise", "-1"], "--target-policy-noise")]]
+         + [(mpc_ddpg, argv, msg) for argv, msg in TD3_DDPG_BAD]
+         + [(mpc_q_learning, argv, msg) for argv, msg in Q_LEARNING_BAD])
+
+
+def run_entry_point(script, argv):
+    """What `python script.py argv` does: tyro.cli, then main."""
+    return script.main(tyro.cli(script.Args, args=argv))
+
+
+@pytest.mark.parametrize("script,argv,message", CASES, ids=[f"{s.SCRIPT}:{' '.join(a)}" for s, a, _ in CASES])
+def test_bad_argument_exits_with_one_line_and_creates_nothing(script, argv, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as excinfo:
+        run_entry_point(script, argv)
+    assert excinfo.value.code not in (0, None)
+    text = str(excinfo.value)
+    assert "\n" not in text and text.startswith("error: ") and message in text, text
+    assert list(tmp_path.iterdir()) == []  # no runs/ folder
+
+
+CHOICES = [(script, flag, value) for script in (mpc_td3, mpc_ddpg, mpc_q_learning)
+           for flag, value in (("--solver", "foo"), ("--env", "Pendulum-v1"))] + [(mpc_q_learning, "--solver", "sqp_hpipm")]
+
+
+@pytest.mark.parametrize("script,flag,value", CHOICES, ids=[f"{s.SCRIPT}:{f}={v}" for s, f, v in CHOICES])
+def test_choices_are_checked_before_anything_is_created(script, flag, value, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as excinfo:
+        run_entry_point(script, [flag, value])
+    assert excinfo.value.code not in (0, None)
+    err = capsys.readouterr().err
+    assert f"invalid choice '{value}' for argument '{flag}'" in " ".join(re.sub(r"[│╭╮╰╯─]", " ", err).split()), err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg, mpc_q_learning], ids=lambda s: s.SCRIPT)
+def test_command_line_prints_one_line_and_exits_non_zero(script, tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / f"{script.SCRIPT}.py"), "--batch-size", "0"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert proc.stderr == "error: --batch-size must be ≥ 1, got 0\n", proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=lambda s: s.SCRIPT)
+def test_budget_too_short_for_the_actor_warns(script, capsys):
+    script.validate(script.Args(env="linear_system", total_timesteps=1000))  # actor_starts 1500
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("warning: --total-timesteps 1000 ≤ --actor-starts 1500"), err
+    script.validate(script.Args(env="linear_system", total_timesteps=1000, actor="mlp"))  # learning_starts 300
+    assert capsys.readouterr().err == ""
+    script.validate(script.Args(env="linear_system", total_timesteps=0))  # the untrained MPC's evaluation
+    script.validate(script.Args(env="linear_system"))
+    assert capsys.readouterr().err == ""
+
+
+def help_text(script) -> str:
+    with pytest.raises(SystemExit) as excinfo:
+        tyro.cli(script.Args, args=["--help"])
+    assert excinfo.value.code == 0
+    return excinfo
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=lambda s: s.SCRIPT)
+def test_help_shows_the_per_env_defaults(script, capsys):
+    help_text(script)
+    out = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
+    budgets = ", ".join(f"{n} on {env}" for env, n in script.TOTAL_TIMESTEPS.items())
+    assert f"(None: the env's budget, {budgets})" in out, out
+    lrs = re.search(r"\(None: the env's, (\S+) on chain_mass, (\S+) on linear_system\)", out)
+    assert lrs and tuple(map(float, lrs.groups())) == (script.THETA_LR["chain_mass"], script.THETA_LR["linear_system"])
+    learn = re.search(r"\(None: chain_mass (.*?), the springs and dampers; linear_system (.*?)\)", out)
+    assert learn and learn.groups() == tuple(" ".join(script.DEFAULT_LEARN[env]) for env in ("chain_mass", "linear_system"))
