@@ -602,10 +602,10 @@ def main(args: Args):
     progress.close()
 
     wall_time = time.time() - start_time
+    outputs = {"run folder (TensorBoard events)": f"runs/{run_name}"}  # everything this run wrote
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        save_model(model_path, args, actor, qf1=qf1)
-        print(f"model saved to {model_path}")
+        outputs["model"] = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        save_model(outputs["model"], args, actor, qf1=qf1)
     steps = max(args.total_timesteps, 1)
     per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
     for key, value in per_step_ms.items():
@@ -621,7 +621,9 @@ def main(args: Args):
         f"degenerate policy gradients {degenerate}/{policy_gradients}, wall time {wall_time:.0f} s; "
         f"ms per step: {split}"
     )
+    print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return {
+        "outputs": outputs,
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,

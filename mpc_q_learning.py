@@ -534,11 +534,16 @@ def main(args: Args) -> dict:
         timer.total += time.perf_counter() - episode_start
 
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
+    outputs = {  # everything this run wrote
+        "run folder (TensorBoard events)": run_dir,
+        f"episode CSVs, episode_0.csv ... episode_{n_episodes - 1}.csv": os.path.join(run_dir, "episodes"),
+        "training CSV": os.path.join(run_dir, "training.csv"),
+    }
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
         plain = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
         torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain}, model_path)
-        print(f"model saved to {model_path}")
+        outputs["model"] = model_path
     figures = []
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
         from envs import linear_system
@@ -551,6 +556,8 @@ def main(args: Args) -> dict:
             for path in figures + [os.path.join(run_dir, "training.csv")]:
                 shutil.copy(path, args.plot_dir)
             figures += [os.path.join(args.plot_dir, os.path.basename(path)) for path in figures]
+            outputs["copy of the training CSV"] = os.path.join(args.plot_dir, "training.csv")
+        outputs.update({f"figure {i + 1}": path for i, path in enumerate(figures)})
     writer.close()
     env.close()
 
@@ -566,7 +573,7 @@ def main(args: Args) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "figures": figures,
+        "figures": figures, "outputs": outputs,
     }
     tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
     print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
@@ -582,6 +589,7 @@ def main(args: Args) -> dict:
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
           f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "
           f"wall time {summary['wall_time']:.1f} s")
+    print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return summary
 
 

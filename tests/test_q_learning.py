@@ -74,6 +74,13 @@ def test_short_run_writes_figure_data(short_run):
         assert os.path.getsize(png) > 10_000
 
 
+def test_short_run_lists_what_it_wrote(short_run):
+    _, out = short_run
+    assert {"training CSV", "model", "figure 1", "figure 2"} <= set(out["outputs"])
+    assert all(os.path.exists(path) for path in out["outputs"].values()), out["outputs"]
+    assert len(os.listdir(out["outputs"]["episode CSVs, episode_0.csv ... episode_3.csv"])) == 4
+
+
 def test_short_run_writes_tensorboard_scalars(short_run):
     _, out = short_run
     events = glob.glob(os.path.join(out["run_dir"], "events.out.tfevents.*"))

@@ -36,10 +36,14 @@ def scalars(run_name: str) -> set[str]:
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
-def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch):
+def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     args = script.Args(env="linear_system", seed=3, save_model=True, **TINY)
     result = script.main(args)
+    printed = capsys.readouterr().out
+    assert set(result["outputs"]) >= {"run folder (TensorBoard events)", "model"}
+    for path in result["outputs"].values():  # every output exists and its path is printed at the end
+        assert os.path.exists(path) and f"  {path}  (" in printed.split("wrote:")[-1], (path, printed)
     tags = scalars(result["run_name"])
     assert set(CLEANRL_KEYS + MPC_KEYS) <= tags
     names = list(result["theta"])
