@@ -130,8 +130,9 @@ class Args:
     """rewards are multiplied by this before they are stored (chain_mass costs are ~1e-3 per step)"""
 
     # Evaluation
-    eval_frequency: int = 1000
-    """deterministic evaluation every this many timesteps (and at the start and the end)"""
+    eval_frequency: int = 500
+    """deterministic evaluation every this many timesteps (and at the start and the end); the
+    evaluation has its own env and draws no random numbers, so it does not change the training"""
     eval_episodes: int = 5
     """episodes per evaluation"""
     eval_seed: int = 10_000
@@ -324,6 +325,28 @@ def build_actor(args: Args, env):
     return actor, TargetMPCActor(actor)
 
 
+def plot_learning_curve(path: str, evaluations: list[tuple[int, float, float]], untrained: str):
+    """Evaluation return and constraint violation vs env steps; the step-0 evaluation (the untrained
+    policy) as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, returns, violations = (np.array(column) for column in zip(*evaluations))
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for ax, values, label in ((axes[0], returns, "eval return"), (axes[1], violations, "constraint violation")):
+        ax.plot(steps, values, "o-", color="C0", label=SCRIPT)
+        ax.axhline(values[0], color="k", linestyle="--", linewidth=0.8, label=untrained)
+        ax.set_ylabel(label)
+        ax.grid(True)
+    axes[0].legend()
+    axes[1].set_xlabel("env steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def save_model(path: str, args: Args, actor, **critics):
     """θ (by name), the args and the state dicts; only tensors and plain values (dict, list, str,
     float, int, bool, None), so that load_model can read it with torch.load(weights_only=True)."""
@@ -462,6 +485,7 @@ def main(args: Args):
     degenerate = degenerate_interval = policy_gradients = 0  # degenerate policy gradients (MPCLayer.n_degenerate)
     eval_return, eval_violation = evaluate(actor, eval_env, args)
     untrained_eval_return, untrained_eval_violation = eval_return, eval_violation
+    evaluations = [(0, eval_return, eval_violation)]  # (env steps, return, violation): the learning curve
     writer.add_scalar("eval/episodic_return", eval_return, 0)
     writer.add_scalar("eval/constraint_violation", eval_violation, 0)
     start_time = time.time()
@@ -632,6 +656,7 @@ def main(args: Args):
             timers["evaluation"] += time.perf_counter() - t0
             writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
             writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
+            evaluations.append((global_step + 1, eval_return, eval_violation))
     progress.close()
 
     wall_time = time.time() - start_time
@@ -639,6 +664,11 @@ def main(args: Args):
     if args.save_model:
         outputs["model"] = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
         save_model(outputs["model"], args, actor, qf1=qf1, qf2=qf2)
+    outputs["evaluations CSV"] = f"runs/{run_name}/evaluations.csv"
+    np.savetxt(outputs["evaluations CSV"], np.array(evaluations), delimiter=",", header="step,eval_return,eval_violation",
+               comments="")
+    outputs["learning curve"] = f"runs/{run_name}/learning_curve.png"
+    plot_learning_curve(outputs["learning curve"], evaluations, "untrained MPC" if is_mpc else "untrained MLP actor")
     steps = max(args.total_timesteps, 1)
     per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
     for key, value in per_step_ms.items():
@@ -656,7 +686,7 @@ def main(args: Args):
     )
     print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return {
-        "outputs": outputs,
+        "outputs": outputs, "evaluations": evaluations,
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,

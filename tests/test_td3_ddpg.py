@@ -65,6 +65,24 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, 
     assert loaded["theta"] == pytest.approx(result["theta"])
 
 
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_evaluation_frequency_does_not_change_the_training(script, tmp_path, monkeypatch):
+    """The evaluation has its own env and draws no random numbers: the same seed learns the same θ
+    whether it evaluates every 40 steps or only at the start and the end; the learning curve
+    (PNG, CSV) has every evaluation."""
+    monkeypatch.chdir(tmp_path)
+    often = script.main(script.Args(env="linear_system", seed=3, **{**TINY, "eval_frequency": 40}))
+    rare = script.main(script.Args(env="linear_system", seed=3, **{**TINY, "eval_frequency": 1000}))
+    assert often["theta"] == rare["theta"] != often["theta_initial"]
+    assert often["episode_returns"] == rare["episode_returns"] and often["solves"] - rare["solves"] == 0
+    assert often["eval_return"] == rare["eval_return"]
+    assert [e[0] for e in often["evaluations"]] == [0, 40, 80, 120, 160]
+    assert [e[0] for e in rare["evaluations"]] == [0, 160]
+    assert os.path.getsize(often["outputs"]["learning curve"]) > 10_000
+    curve = np.loadtxt(often["outputs"]["evaluations CSV"], delimiter=",", skiprows=1)
+    np.testing.assert_allclose(curve, np.array(often["evaluations"]))
+
+
 # the MPC actor waits for actor_starts; the run ends before it
 WARM_UP = dict(total_timesteps=90, learning_starts=50, actor_starts=1000, batch_size=4, horizon=5, eval_episodes=1,
                eval_frequency=1000, policy_frequency=2)
