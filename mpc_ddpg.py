@@ -431,12 +431,6 @@ def main(args: Args):
         args.theta_lr = THETA_LR[args.env]
     if args.total_timesteps is None:
         args.total_timesteps = TOTAL_TIMESTEPS[args.env]
-    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -451,7 +445,16 @@ def main(args: Args):
     action_low, action_high = env.action_space.low, env.action_space.high
     action_scale = torch.as_tensor((action_high - action_low) / 2.0, dtype=torch.float32)
 
-    actor, target_actor = build_actor(args, env)
+    try:
+        actor, target_actor = build_actor(args, env)
+    except ValueError as e:  # --learn or --theta-bounds names that the MPC does not have
+        raise SystemExit(f"error: {e}" if str(e).startswith("--") else f"error: --learn: {e}") from None
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
     is_mpc = isinstance(actor, MPCActor)
     mpc = actor.layer.mpc if is_mpc else None
     # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts

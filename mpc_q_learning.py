@@ -391,16 +391,6 @@ def main(args: Args) -> dict:
     horizon = args.horizon if args.horizon is not None else defaults["horizon"]
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
     learn = args.learn or defaults["learn"]
-    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
-    writer = SummaryWriter(run_dir)
-    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
-    )
-
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -413,11 +403,24 @@ def main(args: Args) -> dict:
         env_kwargs.update(violation_cost=args.violation_cost, cost_at_successor=args.cost_at_successor)
     mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
     env = envs.make_env(args.env, **env_kwargs)
-    mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+    try:
+        mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+    except ValueError as e:  # --learn names that the env's MPC does not have
+        raise SystemExit(f"error: --learn: {e}") from None
     if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
             raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
+
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
+    writer = SummaryWriter(run_dir)
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
+    )
     a_low, a_high = env.action_space.low, env.action_space.high
 
     # TRY NOT TO MODIFY: start the game

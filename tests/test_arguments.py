@@ -44,6 +44,13 @@ Q_LEARNING_BAD = [
     (["--max-grad-norm", "-1"], "--max-grad-norm must be ≥ 0"),
     (["--exploration-fraction", "2"], "--exploration-fraction must be in [0, 1]"),
 ]
+NAMES_BAD = [  # names that only the MPC knows: checked when it is built, still before the run folder
+    (["--env", "linear_system", "--learn", "foo"], "error: --learn: unknown learnable parameters ['foo']"),
+]
+TD3_DDPG_BAD += NAMES_BAD + [
+    (["--env", "linear_system", "--theta-bounds", "nonsense=0,1"], "--theta-bounds 'nonsense=0,1': no θ entry or group"),
+]
+Q_LEARNING_BAD += NAMES_BAD
 CASES = ([(mpc_td3, argv, msg) for argv, msg in TD3_DDPG_BAD + [(["--target-policy-noise", "-1"], "--target-policy-noise")]]
          + [(mpc_ddpg, argv, msg) for argv, msg in TD3_DDPG_BAD]
          + [(mpc_q_learning, argv, msg) for argv, msg in Q_LEARNING_BAD])

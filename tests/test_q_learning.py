@@ -117,6 +117,13 @@ def test_saved_model_loads_for_evaluation(short_run, tmp_path):
     assert evaluation["episode_costs"][0] == pytest.approx(out["episode_costs"][-1], rel=1e-6)
 
 
+def test_same_seed_twice_gives_the_same_run(short_run, tmp_path):
+    args, out = short_run
+    again = ql.main(ql.Args(**{**vars(args), "runs_dir": str(tmp_path), "plot": False, "save_model": False}))
+    assert again["theta"] == out["theta"]
+    assert again["episode_costs"] == out["episode_costs"] and again["episode_violations"] == out["episode_violations"]
+
+
 def collect_transitions(mpc, n_steps, seed=0):
     """Transitions of the greedy MPC policy on the true system, θ fixed."""
     env = envs.make_env("linear_system")
