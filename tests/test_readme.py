@@ -46,6 +46,8 @@ def test_readme_quotes_the_scripts_defaults():
         args = script.Args()
         assert (args.learning_starts, args.policy_frequency, args.actor_starts) == tuple(map(int, m.groups()))
         assert f"(τ = {args.tau:g})" in text
+        assert f"on {args.eval_episodes} fixed deterministic episodes (`--eval-episodes`)" in text
+        assert f"every {args.eval_frequency} steps (`--eval-frequency`)" in text
     m = re.search(r"The defaults are the paper's stated settings: N = (\d+), γ = ([\d.]+), α = ([\de.-]+)", text)
     args = mpc_q_learning.Args()
     assert mpc_q_learning.ENV_DEFAULTS["linear_system"]["horizon"] == int(m.group(1))
