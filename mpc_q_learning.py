@@ -58,7 +58,8 @@ Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/t
 `--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
 cost and the number of steps with a constraint violation; the extra last row (episode =
 total_episodes) is the final evaluation of the learned θ (no learning, no noise, fixed seed),
-as episode_30 in the paper's figures.
+as episode_30 in the paper's figures; episodes/initial_evaluation.csv is the initial θ on that
+same episode (its own env, so the training is unchanged), the "before" of the episodes figure.
 
     python mpc_q_learning.py --plot                         # the paper's case study
     python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
@@ -270,10 +271,31 @@ def write_csv(path: str, header: list[str], rows: list[list]) -> None:
         writer.writerows(rows)
 
 
-def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
-    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution.
-    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b)."""
-    hlines = hlines or {}
+def greedy_episode(mpc: MPC, env, seed: int) -> list[list]:
+    """One episode of the greedy policy π_θ (no learning, no noise) from env.reset(seed=seed):
+    rows [k, *s, *a, L, violated]; a separate env, so that it changes nothing in the training."""
+    obs, _ = env.reset(seed=seed)
+    sol, rows, done = mpc.solve(obs), [], False
+    while not done:
+        next_obs, _, terminated, truncated, info = env.step(sol.u0)
+        rows.append([len(rows), *obs, *sol.u0, info["stage_cost"], info["constraint_violation"] > 0.0])
+        done = terminated or truncated
+        if not done:
+            obs, sol = next_obs, mpc.solve(next_obs, warm_start=mpc.shift(sol))
+    return rows
+
+
+def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
+             bounds: dict[str, tuple[float, float]] | None = None) -> list[str]:
+    """The paper's two figures from the run's CSVs.
+
+    Episodes: the initial θ and the learned θ on the same episode (the final evaluation's initial
+    state and disturbances, no exploration; episodes/initial_evaluation.csv and the last episode),
+    else the first and the last episode. Training: each θ group (as the change from its initial
+    value where that is small against the values), the violating steps and the cost per episode.
+    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b);
+    bounds: (lower, upper) state constraints by state column, drawn in red."""
+    hlines, bounds = hlines or {}, bounds or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -285,25 +307,35 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
 
     training = read(os.path.join(run_dir, "training.csv"))
     episodes = training["episode"].astype(int)
-    first, last = (read(os.path.join(run_dir, "episodes", f"episode_{i}.csv")) for i in (episodes[0], episodes[-1]))
+    initial_path = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
+    last = read(os.path.join(run_dir, "episodes", f"episode_{episodes[-1]}.csv"))
+    if os.path.exists(initial_path):
+        first = read(initial_path)
+        labels = ("initial θ", f"learned θ (after {episodes[-1]} episodes)")
+    else:
+        first = read(os.path.join(run_dir, "episodes", f"episode_{episodes[0]}.csv"))
+        labels = (f"episode {episodes[0]}", f"episode {episodes[-1]}")
     states = [c for c in first if re.fullmatch(r"x_\d+", c)]
     inputs = [c for c in first if re.fullmatch(r"u(_\d+)?", c)]
     state_panels = [[c] for c in states] if len(states) <= 4 else [states]
     panels = state_panels + [inputs, ["cost"]]
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(7, 1.8 * len(panels)))
     for ax, cols in zip(axes, panels):
-        for data, color, label in ((first, "C0", f"episode {episodes[0]}"), (last, "C1", f"episode {episodes[-1]}")):
+        for data, color, label in ((first, "C0", labels[0]), (last, "C1", labels[1])):
             for j, c in enumerate(cols):
                 ax.plot(data["k"], data[c], color=color, alpha=1.0 if j == 0 else 0.6,
                         label=label if j == 0 else None)
         ax.set_ylabel(cols[0] if len(cols) == 1 else ("states" if cols is states else "inputs"))
-        if len(cols) == 1 and cols[0] in hlines:
+        if len(cols) == 1 and cols[0] in bounds:
+            for b, name in zip(bounds[cols[0]], ("lower", "upper")):
+                ax.axhline(b, color="C3", linestyle="-", linewidth=1.0, label="state constraint" if name == "lower" else None)
+        if len(cols) == 1 and cols[0] in hlines and cols[0] not in bounds:
             ax.axhline(hlines[cols[0]], color="k", linestyle="--", linewidth=0.8)
         ax.grid(True)
     axes[-1].set_yscale("log")
     axes[-1].set_ylabel("L")
     axes[-1].set_xlabel("k")
-    axes[0].legend()
+    axes[0].legend(fontsize="small")
     fig.tight_layout()
     episodes_png = os.path.join(run_dir, "episodes_before_after.png")
     fig.savefig(episodes_png, dpi=120)
@@ -313,18 +345,30 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     groups: dict[str, list[str]] = {}
     for c in theta_cols:
         groups.setdefault(re.sub(r"(_\d+)+$", "", c), []).append(c)
-    fig, axes = plt.subplots(len(groups) + 1, 1, sharex=True, figsize=(7, 1.8 * (len(groups) + 1)))
+    extra = ["violations"] if "violations" in training else []
+    fig, axes = plt.subplots(len(groups) + len(extra) + 1, 1, sharex=True,
+                             figsize=(7, 1.8 * (len(groups) + len(extra) + 1)))
     for ax, (base, cols) in zip(axes, groups.items()):
+        initial = np.array([training[c][0] for c in cols])
+        change = max(float(np.max(np.abs(training[c] - training[c][0]))) for c in cols)
+        relative = np.ptp(initial) > 3 * change  # the change would be hard to see at the values' scale
         for c in cols:
-            ax.plot(episodes, training[c], label=c)
-        ax.set_ylabel(base)
-        if base in hlines:
-            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8)
+            ax.plot(episodes, training[c] - training[c][0] if relative else training[c], label=c)
+        ax.set_ylabel(f"{base} − {base}(0)" if relative else base)
+        if base in hlines and not relative:
+            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8,
+                       label="mean disturbance" if base == "b" else None)
         ax.grid(True)
         if len(cols) <= 6:
             ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5))
+    if extra:
+        axes[-2].bar(episodes, training["violations"], color="C3")
+        axes[-2].set_ylabel("violating steps")
+        axes[-2].grid(True)
     axes[-1].plot(episodes, training["cost"])
     axes[-1].set_yscale("log")
+    axes[-1].yaxis.set_major_locator(matplotlib.ticker.LogLocator(numticks=5))
+    axes[-1].yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[-1].set_ylabel("J (episode cost)")
     axes[-1].set_xlabel("episode")
     axes[-1].grid(True)
@@ -422,6 +466,13 @@ def main(args: Args) -> dict:
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
     )
     a_low, a_high = env.action_space.low, env.action_space.high
+    nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
+    header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
+    if args.final_eval:  # the initial θ on the final evaluation's episode: the "before" of the figure
+        rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET)
+        write_csv(os.path.join(run_dir, "episodes", "initial_evaluation.csv"), header, [r[:-1] for r in rows])
+        writer.add_scalar("eval/episodic_cost", float(sum(r[-2] for r in rows)), 0)
+        writer.add_scalar("eval/constraint_violations", int(sum(r[-1] for r in rows)), 0)
 
     # TRY NOT TO MODIFY: start the game
     start_time = time.time()
@@ -504,8 +555,6 @@ def main(args: Args) -> dict:
         total_skipped += n_skipped
         n_clipped = sum(norm > args.max_grad_norm for norm in update_norms) if args.max_grad_norm > 0 else 0
         total_clipped += n_clipped
-        nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
-        header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
         write_csv(os.path.join(run_dir, "episodes", f"episode_{episode}.csv"), header, [r[:-1] for r in rows])
         training_rows.append([episode, *theta_at_start, episode_cost, violations])
 
@@ -542,6 +591,8 @@ def main(args: Args) -> dict:
         f"episode CSVs, episode_0.csv ... episode_{n_episodes - 1}.csv": os.path.join(run_dir, "episodes"),
         "training CSV": os.path.join(run_dir, "training.csv"),
     }
+    if args.final_eval:
+        outputs["the initial θ on the final evaluation's episode"] = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
         plain = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
@@ -551,9 +602,10 @@ def main(args: Args) -> dict:
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
         from envs import linear_system
 
-        hlines = {"x_0": 0.0, "b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} \
+        hlines = {"b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} if args.env == "linear_system" else {}
+        bounds = {f"x_{i}": (lo, hi) for i, (lo, hi) in enumerate(zip(linear_system.S_LB, linear_system.S_UB))} \
             if args.env == "linear_system" else {}
-        figures = plot_run(run_dir, hlines)
+        figures = plot_run(run_dir, hlines, bounds)
         if args.plot_dir:
             os.makedirs(args.plot_dir, exist_ok=True)
             for path in figures + [os.path.join(run_dir, "training.csv")]:

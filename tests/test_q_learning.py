@@ -78,7 +78,13 @@ def test_short_run_lists_what_it_wrote(short_run):
     _, out = short_run
     assert {"training CSV", "model", "figure 1", "figure 2"} <= set(out["outputs"])
     assert all(os.path.exists(path) for path in out["outputs"].values()), out["outputs"]
-    assert len(os.listdir(out["outputs"]["episode CSVs, episode_0.csv ... episode_3.csv"])) == 4
+    episode_csvs = sorted(os.listdir(out["outputs"]["episode CSVs, episode_0.csv ... episode_3.csv"]))
+    assert episode_csvs == [*[f"episode_{i}.csv" for i in range(4)], "initial_evaluation.csv"]
+    # the figure's "before": the initial θ on the final evaluation's episode (same initial state, no noise)
+    header, initial = read_csv(os.path.join(out["run_dir"], "episodes", "initial_evaluation.csv"))
+    _, final = read_csv(os.path.join(out["run_dir"], "episodes", "episode_3.csv"))
+    assert initial.shape == final.shape and np.array_equal(initial[0, 1:3], final[0, 1:3])
+    assert not np.allclose(initial[:, -1], final[:, -1])  # another θ, another episode cost
 
 
 def test_short_run_writes_tensorboard_scalars(short_run):
