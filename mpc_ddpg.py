@@ -18,9 +18,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import random
+import sys
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -45,6 +46,7 @@ THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
 TOTAL_TIMESTEPS = {"chain_mass": 6000, "linear_system": 3000}
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 
 
 @dataclass
@@ -66,9 +68,9 @@ class Args:
     horizon: int = 10
     """MPC horizon N"""
     learn: tuple[str, ...] | None = None
-    """learnable θ groups passed to envs.make_mpc (default: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
+    """learnable θ groups passed to envs.make_mpc (None: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
     solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
-    """NLP solver of the MPC (default: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
+    """NLP solver of the MPC (None: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -84,11 +86,11 @@ class Args:
 
     # Algorithm specific arguments
     total_timesteps: int | None = None
-    """total timesteps of the experiments (default: TOTAL_TIMESTEPS of the env)"""
+    """total timesteps of the experiments (None: the env's budget, 6000 on chain_mass, 3000 on linear_system)"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
-    """the learning rate of the MPC actor's raw θ (default: THETA_LR of the env)"""
+    """the learning rate of the MPC actor's raw θ (None: the env's, 1e-3 on chain_mass, 1e-4 on linear_system)"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float = 0.9
@@ -116,8 +118,9 @@ class Args:
     """rewards are multiplied by this before they are stored (chain_mass costs are ~1e-3 per step)"""
 
     # Evaluation
-    eval_frequency: int = 1000
-    """deterministic evaluation every this many timesteps (and at the start and the end)"""
+    eval_frequency: int = 500
+    """deterministic evaluation every this many timesteps (and at the start and the end); the
+    evaluation has its own env and draws no random numbers, so it does not change the training"""
     eval_episodes: int = 5
     """episodes per evaluation"""
     eval_seed: int = 10_000
@@ -310,9 +313,60 @@ def build_actor(args: Args, env):
     return actor, TargetMPCActor(actor)
 
 
+def plot_learning_curve(path: str, evaluations: list[tuple[int, float, float]], untrained: str):
+    """Evaluation return and constraint violation vs env steps; the step-0 evaluation (the untrained
+    policy) as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, returns, violations = (np.array(column) for column in zip(*evaluations))
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for ax, values, label in ((axes[0], returns, "eval return"), (axes[1], violations, "constraint violation")):
+        ax.plot(steps, values, "o-", color="C0", label=SCRIPT)
+        ax.axhline(values[0], color="k", linestyle="--", linewidth=0.8, label=untrained)
+        ax.set_ylabel(label)
+        ax.grid(True)
+    axes[0].legend()
+    axes[1].set_xlabel("env steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def save_model(path: str, args: Args, actor, **critics):
+    """θ (by name), the args and the state dicts; only tensors and plain values (dict, list, str,
+    float, int, bool, None), so that load_model can read it with torch.load(weights_only=True)."""
+    plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(args).items()}
+    torch.save({"script": SCRIPT, "args": plain_args, "theta": theta_by_name(actor), "actor": actor.state_dict(),
+                **{name: critic.state_dict() for name, critic in critics.items()}}, path)
+
+
+def load_model(path: str) -> dict:
+    """A model saved by this script's save_model, read with weights_only=True (a pickle that would
+    run code is rejected, not executed). Any other file exits with one line naming the problem."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: --eval-model {path}: no such file")
+    try:
+        checkpoint = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: --eval-model {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
+    script = checkpoint.get("script") if isinstance(checkpoint, dict) else None
+    if script != SCRIPT:
+        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: --eval-model {path}: not a model of {SCRIPT}.py, {origin}")
+    unknown = set(checkpoint.get("args", {})) - {f.name for f in fields(Args)}
+    if unknown or not {"args", "theta", "actor"} <= set(checkpoint):
+        raise SystemExit(f"error: --eval-model {path}: a {SCRIPT}.py model of another version (unknown args {sorted(unknown)})")
+    return checkpoint
+
+
 def evaluate_saved_model(args: Args):
-    checkpoint = torch.load(args.eval_model, weights_only=False)
-    saved = Args(**{**checkpoint["args"], "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
+    checkpoint = load_model(args.eval_model)
+    saved_args = {key: tuple(value) if isinstance(value, list) else value for key, value in checkpoint["args"].items()}
+    saved = Args(**{**saved_args, "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
     if isinstance(actor, MPCActor):
@@ -325,19 +379,58 @@ def evaluate_saved_model(args: Args):
     return {"eval_return": eval_return, "eval_violation": eval_violation, "theta": theta_by_name(actor)}
 
 
+def validate(args: Args):
+    """Checks the arguments before anything is created: exits with one line naming the first bad
+    argument and its allowed range. Warns (one line) when the run is too short for the actor to learn."""
+    checks = [
+        ("--seed", args.seed >= 0, "≥ 0"),
+        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
+        ("--horizon", args.horizon >= 1, "≥ 1"),
+        ("--mpc-tol", args.mpc_tol > 0, "> 0"),
+        ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
+        ("--workers", args.workers >= 1, "≥ 1"),
+        ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
+        ("--learning-rate", args.learning_rate > 0, "> 0"),
+        ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
+        ("--buffer-size", args.buffer_size >= 1, "≥ 1"),
+        ("--gamma", 0 <= args.gamma <= 1, "in [0, 1]"),
+        ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
+        ("--batch-size", args.batch_size >= 1, "≥ 1"),
+        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
+        ("--actor-starts", args.actor_starts >= 0, "≥ 0"),
+        ("--policy-frequency", args.policy_frequency >= 1, "≥ 1"),
+        ("--reward-scale", args.reward_scale > 0, "> 0"),
+        ("--eval-frequency", args.eval_frequency >= 1, "≥ 1"),
+        ("--eval-episodes", args.eval_episodes >= 1, "≥ 1"),
+    ]
+    for flag, ok, allowed in checks:
+        if not ok:
+            raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
+    for bound in args.theta_bounds:
+        name, _, values = bound.partition("=")
+        try:
+            lo, hi = (float(v) for v in values.split(","))
+        except ValueError:
+            lo = hi = float("nan")
+        if not name or not lo <= hi:
+            raise SystemExit(f"error: --theta-bounds {bound!r} must read name=lo,hi with lo ≤ hi (e.g. l=0.02,0.06)")
+    total = TOTAL_TIMESTEPS[args.env] if args.total_timesteps is None else args.total_timesteps
+    starts, flag = (max(args.actor_starts, args.learning_starts), "--actor-starts") if args.actor == "mpc" \
+        else (args.learning_starts, "--learning-starts")
+    if args.eval_model is None and 0 < total <= starts + 1:  # the actor updates at steps > starts
+        print(f"warning: --total-timesteps {total} ≤ {flag} {starts} + 1: the {args.actor.upper()} actor is never "
+              f"updated, the run evaluates its initial policy", file=sys.stderr)
+
+
 def main(args: Args):
+    validate(args)  # before anything is created
     if args.eval_model is not None:
         return evaluate_saved_model(args)
     if args.theta_lr is None:
         args.theta_lr = THETA_LR[args.env]
     if args.total_timesteps is None:
         args.total_timesteps = TOTAL_TIMESTEPS[args.env]
-    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -352,7 +445,16 @@ def main(args: Args):
     action_low, action_high = env.action_space.low, env.action_space.high
     action_scale = torch.as_tensor((action_high - action_low) / 2.0, dtype=torch.float32)
 
-    actor, target_actor = build_actor(args, env)
+    try:
+        actor, target_actor = build_actor(args, env)
+    except ValueError as e:  # --learn or --theta-bounds names that the MPC does not have
+        raise SystemExit(f"error: {e}" if str(e).startswith("--") else f"error: --learn: {e}") from None
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
     is_mpc = isinstance(actor, MPCActor)
     mpc = actor.layer.mpc if is_mpc else None
     # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts
@@ -369,6 +471,7 @@ def main(args: Args):
     degenerate = degenerate_interval = policy_gradients = 0  # degenerate policy gradients (MPCLayer.n_degenerate)
     eval_return, eval_violation = evaluate(actor, eval_env, args)
     untrained_eval_return, untrained_eval_violation = eval_return, eval_violation
+    evaluations = [(0, eval_return, eval_violation)]  # (env steps, return, violation): the learning curve
     writer.add_scalar("eval/episodic_return", eval_return, 0)
     writer.add_scalar("eval/constraint_violation", eval_violation, 0)
     start_time = time.time()
@@ -523,14 +626,19 @@ def main(args: Args):
             timers["evaluation"] += time.perf_counter() - t0
             writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
             writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
+            evaluations.append((global_step + 1, eval_return, eval_violation))
     progress.close()
 
     wall_time = time.time() - start_time
+    outputs = {"run folder (TensorBoard events)": f"runs/{run_name}"}  # everything this run wrote
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "theta": theta_by_name(actor), "actor": actor.state_dict(),
-                    "qf1": qf1.state_dict()}, model_path)
-        print(f"model saved to {model_path}")
+        outputs["model"] = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        save_model(outputs["model"], args, actor, qf1=qf1)
+    outputs["evaluations CSV"] = f"runs/{run_name}/evaluations.csv"
+    np.savetxt(outputs["evaluations CSV"], np.array(evaluations), delimiter=",", header="step,eval_return,eval_violation",
+               comments="")
+    outputs["learning curve"] = f"runs/{run_name}/learning_curve.png"
+    plot_learning_curve(outputs["learning curve"], evaluations, "untrained MPC" if is_mpc else "untrained MLP actor")
     steps = max(args.total_timesteps, 1)
     per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
     for key, value in per_step_ms.items():
@@ -546,7 +654,9 @@ def main(args: Args):
         f"degenerate policy gradients {degenerate}/{policy_gradients}, wall time {wall_time:.0f} s; "
         f"ms per step: {split}"
     )
+    print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return {
+        "outputs": outputs, "evaluations": evaluations,
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,

@@ -58,7 +58,8 @@ Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/t
 `--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
 cost and the number of steps with a constraint violation; the extra last row (episode =
 total_episodes) is the final evaluation of the learned θ (no learning, no noise, fixed seed),
-as episode_30 in the paper's figures.
+as episode_30 in the paper's figures; episodes/initial_evaluation.csv is the initial θ on that
+same episode (its own env, so the training is unchanged), the "before" of the episodes figure.
 
     python mpc_q_learning.py --plot                         # the paper's case study
     python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
@@ -79,6 +80,7 @@ import csv
 import random
 import re
 import shutil
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -94,6 +96,7 @@ import envs
 from mpc_core import MPC, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
 
 # Per-env defaults used when the corresponding Args field is None.
 ENV_DEFAULTS = {
@@ -109,7 +112,7 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment (env disturbances, exploration noise, replay sampling)"""
-    env: str = "linear_system"
+    env: Literal["linear_system", "chain_mass"] = "linear_system"
     """the task: linear_system (the paper's case study) or chain_mass"""
     n_mass: int = 3
     """chain_mass only: number of balls"""
@@ -122,8 +125,8 @@ class Args:
     authors' env does (--no-cost-at-successor: L(s, a), the MDP as the paper writes it)"""
     horizon: int | None = None
     """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
-    solver: str = "ipopt"
-    """NLP solver of the MPC: ipopt or fatrop"""
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    """NLP solver of the MPC"""
     learn: tuple[str, ...] | None = None
     """learnable θ blocks passed to the env's make_mpc (None: V0 b f A B for linear_system,
     Q R k l d for chain_mass)"""
@@ -268,10 +271,31 @@ def write_csv(path: str, header: list[str], rows: list[list]) -> None:
         writer.writerows(rows)
 
 
-def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
-    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution.
-    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b)."""
-    hlines = hlines or {}
+def greedy_episode(mpc: MPC, env, seed: int) -> list[list]:
+    """One episode of the greedy policy π_θ (no learning, no noise) from env.reset(seed=seed):
+    rows [k, *s, *a, L, violated]; a separate env, so that it changes nothing in the training."""
+    obs, _ = env.reset(seed=seed)
+    sol, rows, done = mpc.solve(obs), [], False
+    while not done:
+        next_obs, _, terminated, truncated, info = env.step(sol.u0)
+        rows.append([len(rows), *obs, *sol.u0, info["stage_cost"], info["constraint_violation"] > 0.0])
+        done = terminated or truncated
+        if not done:
+            obs, sol = next_obs, mpc.solve(next_obs, warm_start=mpc.shift(sol))
+    return rows
+
+
+def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
+             bounds: dict[str, tuple[float, float]] | None = None) -> list[str]:
+    """The paper's two figures from the run's CSVs.
+
+    Episodes: the initial θ and the learned θ on the same episode (the final evaluation's initial
+    state and disturbances, no exploration; episodes/initial_evaluation.csv and the last episode),
+    else the first and the last episode. Training: each θ group (as the change from its initial
+    value where that is small against the values), the violating steps and the cost per episode.
+    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b);
+    bounds: (lower, upper) state constraints by state column, drawn in red."""
+    hlines, bounds = hlines or {}, bounds or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -283,25 +307,35 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
 
     training = read(os.path.join(run_dir, "training.csv"))
     episodes = training["episode"].astype(int)
-    first, last = (read(os.path.join(run_dir, "episodes", f"episode_{i}.csv")) for i in (episodes[0], episodes[-1]))
+    initial_path = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
+    last = read(os.path.join(run_dir, "episodes", f"episode_{episodes[-1]}.csv"))
+    if os.path.exists(initial_path):
+        first = read(initial_path)
+        labels = ("initial θ", f"learned θ (after {episodes[-1]} episodes)")
+    else:
+        first = read(os.path.join(run_dir, "episodes", f"episode_{episodes[0]}.csv"))
+        labels = (f"episode {episodes[0]}", f"episode {episodes[-1]}")
     states = [c for c in first if re.fullmatch(r"x_\d+", c)]
     inputs = [c for c in first if re.fullmatch(r"u(_\d+)?", c)]
     state_panels = [[c] for c in states] if len(states) <= 4 else [states]
     panels = state_panels + [inputs, ["cost"]]
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(7, 1.8 * len(panels)))
     for ax, cols in zip(axes, panels):
-        for data, color, label in ((first, "C0", f"episode {episodes[0]}"), (last, "C1", f"episode {episodes[-1]}")):
+        for data, color, label in ((first, "C0", labels[0]), (last, "C1", labels[1])):
             for j, c in enumerate(cols):
                 ax.plot(data["k"], data[c], color=color, alpha=1.0 if j == 0 else 0.6,
                         label=label if j == 0 else None)
         ax.set_ylabel(cols[0] if len(cols) == 1 else ("states" if cols is states else "inputs"))
-        if len(cols) == 1 and cols[0] in hlines:
+        if len(cols) == 1 and cols[0] in bounds:
+            for b, name in zip(bounds[cols[0]], ("lower", "upper")):
+                ax.axhline(b, color="C3", linestyle="-", linewidth=1.0, label="state constraint" if name == "lower" else None)
+        if len(cols) == 1 and cols[0] in hlines and cols[0] not in bounds:
             ax.axhline(hlines[cols[0]], color="k", linestyle="--", linewidth=0.8)
         ax.grid(True)
     axes[-1].set_yscale("log")
     axes[-1].set_ylabel("L")
     axes[-1].set_xlabel("k")
-    axes[0].legend()
+    axes[0].legend(fontsize="small")
     fig.tight_layout()
     episodes_png = os.path.join(run_dir, "episodes_before_after.png")
     fig.savefig(episodes_png, dpi=120)
@@ -311,18 +345,30 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     groups: dict[str, list[str]] = {}
     for c in theta_cols:
         groups.setdefault(re.sub(r"(_\d+)+$", "", c), []).append(c)
-    fig, axes = plt.subplots(len(groups) + 1, 1, sharex=True, figsize=(7, 1.8 * (len(groups) + 1)))
+    extra = ["violations"] if "violations" in training else []
+    fig, axes = plt.subplots(len(groups) + len(extra) + 1, 1, sharex=True,
+                             figsize=(7, 1.8 * (len(groups) + len(extra) + 1)))
     for ax, (base, cols) in zip(axes, groups.items()):
+        initial = np.array([training[c][0] for c in cols])
+        change = max(float(np.max(np.abs(training[c] - training[c][0]))) for c in cols)
+        relative = np.ptp(initial) > 3 * change  # the change would be hard to see at the values' scale
         for c in cols:
-            ax.plot(episodes, training[c], label=c)
-        ax.set_ylabel(base)
-        if base in hlines:
-            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8)
+            ax.plot(episodes, training[c] - training[c][0] if relative else training[c], label=c)
+        ax.set_ylabel(f"{base} − {base}(0)" if relative else base)
+        if base in hlines and not relative:
+            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8,
+                       label="mean disturbance" if base == "b" else None)
         ax.grid(True)
         if len(cols) <= 6:
             ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5))
+    if extra:
+        axes[-2].bar(episodes, training["violations"], color="C3")
+        axes[-2].set_ylabel("violating steps")
+        axes[-2].grid(True)
     axes[-1].plot(episodes, training["cost"])
     axes[-1].set_yscale("log")
+    axes[-1].yaxis.set_major_locator(matplotlib.ticker.LogLocator(numticks=5))
+    axes[-1].yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[-1].set_ylabel("J (episode cost)")
     axes[-1].set_xlabel("episode")
     axes[-1].grid(True)
@@ -333,24 +379,62 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     return [episodes_png, training_png]
 
 
+def load_model(path: str) -> dict:
+    """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
+    run code is rejected, not executed). Any other file exits with one line naming the problem."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: --load-model {path}: no such file")
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: --load-model {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
+    script = saved.get("script") if isinstance(saved, dict) else None
+    if script != SCRIPT:
+        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: --load-model {path}: not a model of {SCRIPT}.py, {origin}")
+    if not isinstance(saved.get("theta"), dict):
+        raise SystemExit(f"error: --load-model {path}: a {SCRIPT}.py model without θ")
+    return saved
+
+
+def validate(args: Args) -> None:
+    """Checks the arguments before anything is created: exits with one line naming the first bad
+    argument and its allowed range. Warns (one line) when replay never reaches learning_starts."""
+    checks = [
+        ("--seed", args.seed >= 0, "≥ 0"),
+        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
+        ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
+        ("--gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+        ("--total-episodes", args.total_episodes >= 0, "≥ 0"),
+        ("--episode-length", args.episode_length >= 1, "≥ 1"),
+        ("--learning-rate", args.learning_rate is None or args.learning_rate > 0, "> 0"),
+        ("--max-grad-norm", args.max_grad_norm >= 0, "≥ 0 (0: no clipping)"),
+        ("--buffer-size", args.buffer_size >= 0, "≥ 0 (0: no replay)"),
+        ("--batch-size", args.batch_size >= 1, "≥ 1"),
+        ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
+        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        ("--exploration-noise-final", args.exploration_noise_final is None or args.exploration_noise_final >= 0, "≥ 0"),
+        ("--exploration-fraction", 0 <= args.exploration_fraction <= 1, "in [0, 1]"),
+    ]
+    for flag, ok, allowed in checks:
+        if not ok:
+            raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
+    if args.total_episodes == 0 and not args.final_eval:
+        raise SystemExit("error: --total-episodes 0 with --no-final-eval runs nothing (give episodes or keep the final evaluation)")
+    if args.buffer_size > 0 and args.total_episodes * args.episode_length <= args.learning_starts:
+        print(f"warning: --total-episodes {args.total_episodes} × --episode-length {args.episode_length} ≤ "
+              f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
+
+
 def main(args: Args) -> dict:
+    validate(args)
+    saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
-    if args.env not in ENV_DEFAULTS:
-        raise ValueError(f"unknown env {args.env!r}; known envs: {', '.join(ENV_DEFAULTS)}")
     defaults = ENV_DEFAULTS[args.env]
-    horizon = args.horizon or defaults["horizon"]
+    horizon = args.horizon if args.horizon is not None else defaults["horizon"]
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
     learn = args.learn or defaults["learn"]
-    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
-    writer = SummaryWriter(run_dir)
-    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
-    )
-
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -363,13 +447,32 @@ def main(args: Args) -> dict:
         env_kwargs.update(violation_cost=args.violation_cost, cost_at_successor=args.cost_at_successor)
     mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
     env = envs.make_env(args.env, **env_kwargs)
-    mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
-    if args.load_model:
-        saved = torch.load(args.load_model, weights_only=False)
+    try:
+        mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+    except ValueError as e:  # --learn names that the env's MPC does not have
+        raise SystemExit(f"error: --learn: {e}") from None
+    if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
-            raise ValueError(f"{args.load_model} holds θ entries {list(saved['theta'])}, the MPC has {mpc.theta_names}")
+            raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
+
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
+    writer = SummaryWriter(run_dir)
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
+    )
     a_low, a_high = env.action_space.low, env.action_space.high
+    nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
+    header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
+    if args.final_eval:  # the initial θ on the final evaluation's episode: the "before" of the figure
+        rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET)
+        write_csv(os.path.join(run_dir, "episodes", "initial_evaluation.csv"), header, [r[:-1] for r in rows])
+        writer.add_scalar("eval/episodic_cost", float(sum(r[-2] for r in rows)), 0)
+        writer.add_scalar("eval/constraint_violations", int(sum(r[-1] for r in rows)), 0)
 
     # TRY NOT TO MODIFY: start the game
     start_time = time.time()
@@ -452,8 +555,6 @@ def main(args: Args) -> dict:
         total_skipped += n_skipped
         n_clipped = sum(norm > args.max_grad_norm for norm in update_norms) if args.max_grad_norm > 0 else 0
         total_clipped += n_clipped
-        nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
-        header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
         write_csv(os.path.join(run_dir, "episodes", f"episode_{episode}.csv"), header, [r[:-1] for r in rows])
         training_rows.append([episode, *theta_at_start, episode_cost, violations])
 
@@ -485,22 +586,33 @@ def main(args: Args) -> dict:
         timer.total += time.perf_counter() - episode_start
 
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
+    outputs = {  # everything this run wrote
+        "run folder (TensorBoard events)": run_dir,
+        f"episode CSVs, episode_0.csv ... episode_{n_episodes - 1}.csv": os.path.join(run_dir, "episodes"),
+        "training CSV": os.path.join(run_dir, "training.csv"),
+    }
+    if args.final_eval:
+        outputs["the initial θ on the final evaluation's episode"] = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        torch.save({"theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": hyperparameters}, model_path)
-        print(f"model saved to {model_path}")
+        plain = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain}, model_path)
+        outputs["model"] = model_path
     figures = []
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
         from envs import linear_system
 
-        hlines = {"x_0": 0.0, "b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} \
+        hlines = {"b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} if args.env == "linear_system" else {}
+        bounds = {f"x_{i}": (lo, hi) for i, (lo, hi) in enumerate(zip(linear_system.S_LB, linear_system.S_UB))} \
             if args.env == "linear_system" else {}
-        figures = plot_run(run_dir, hlines)
+        figures = plot_run(run_dir, hlines, bounds)
         if args.plot_dir:
             os.makedirs(args.plot_dir, exist_ok=True)
             for path in figures + [os.path.join(run_dir, "training.csv")]:
                 shutil.copy(path, args.plot_dir)
             figures += [os.path.join(args.plot_dir, os.path.basename(path)) for path in figures]
+            outputs["copy of the training CSV"] = os.path.join(args.plot_dir, "training.csv")
+        outputs.update({f"figure {i + 1}": path for i, path in enumerate(figures)})
     writer.close()
     env.close()
 
@@ -516,7 +628,7 @@ def main(args: Args) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "figures": figures,
+        "figures": figures, "outputs": outputs,
     }
     tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
     print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
@@ -532,6 +644,7 @@ def main(args: Args) -> dict:
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
           f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "
           f"wall time {summary['wall_time']:.1f} s")
+    print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return summary
 
 

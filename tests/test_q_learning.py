@@ -74,6 +74,19 @@ def test_short_run_writes_figure_data(short_run):
         assert os.path.getsize(png) > 10_000
 
 
+def test_short_run_lists_what_it_wrote(short_run):
+    _, out = short_run
+    assert {"training CSV", "model", "figure 1", "figure 2"} <= set(out["outputs"])
+    assert all(os.path.exists(path) for path in out["outputs"].values()), out["outputs"]
+    episode_csvs = sorted(os.listdir(out["outputs"]["episode CSVs, episode_0.csv ... episode_3.csv"]))
+    assert episode_csvs == [*[f"episode_{i}.csv" for i in range(4)], "initial_evaluation.csv"]
+    # the figure's "before": the initial θ on the final evaluation's episode (same initial state, no noise)
+    header, initial = read_csv(os.path.join(out["run_dir"], "episodes", "initial_evaluation.csv"))
+    _, final = read_csv(os.path.join(out["run_dir"], "episodes", "episode_3.csv"))
+    assert initial.shape == final.shape and np.array_equal(initial[0, 1:3], final[0, 1:3])
+    assert not np.allclose(initial[:, -1], final[:, -1])  # another θ, another episode cost
+
+
 def test_short_run_writes_tensorboard_scalars(short_run):
     _, out = short_run
     events = glob.glob(os.path.join(out["run_dir"], "events.out.tfevents.*"))
@@ -108,6 +121,13 @@ def test_saved_model_loads_for_evaluation(short_run, tmp_path):
                                  runs_dir=str(tmp_path), progress_bar=False))
     assert evaluation["theta"] == out["theta"]  # no learning during the evaluation
     assert evaluation["episode_costs"][0] == pytest.approx(out["episode_costs"][-1], rel=1e-6)
+
+
+def test_same_seed_twice_gives_the_same_run(short_run, tmp_path):
+    args, out = short_run
+    again = ql.main(ql.Args(**{**vars(args), "runs_dir": str(tmp_path), "plot": False, "save_model": False}))
+    assert again["theta"] == out["theta"]
+    assert again["episode_costs"] == out["episode_costs"] and again["episode_violations"] == out["episode_violations"]
 
 
 def collect_transitions(mpc, n_steps, seed=0):
