@@ -26,7 +26,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import random
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields
@@ -325,6 +327,10 @@ def build_actor(args: Args, env):
     return actor, TargetMPCActor(actor)
 
 
+def write_evaluations(path: str, evaluations: list[tuple[int, float, float]]):
+    np.savetxt(path, np.array(evaluations), delimiter=",", header="step,eval_return,eval_violation", comments="")
+
+
 def plot_learning_curve(path: str, evaluations: list[tuple[int, float, float]], untrained: str):
     """Evaluation return and constraint violation vs env steps; the step-0 evaluation (the untrained
     policy) as a dashed line."""
@@ -347,12 +353,30 @@ def plot_learning_curve(path: str, evaluations: list[tuple[int, float, float]], 
     plt.close(fig)
 
 
-def save_model(path: str, args: Args, actor, **critics):
-    """θ (by name), the args and the state dicts; only tensors and plain values (dict, list, str,
-    float, int, bool, None), so that load_model can read it with torch.load(weights_only=True)."""
+def save_model(path: str, args: Args, actor, step: int | None = None, **critics):
+    """θ (by name), the args, the env steps done and the state dicts; only tensors and plain values
+    (dict, list, str, float, int, bool, None), so that load_model can read it with weights_only=True."""
     plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(args).items()}
-    torch.save({"script": SCRIPT, "args": plain_args, "theta": theta_by_name(actor), "actor": actor.state_dict(),
-                **{name: critic.state_dict() for name, critic in critics.items()}}, path)
+    torch.save({"script": SCRIPT, "args": plain_args, "step": step, "theta": theta_by_name(actor),
+                "actor": actor.state_dict(), **{name: critic.state_dict() for name, critic in critics.items()}}, path)
+
+
+def stop_on_signals() -> threading.Event:
+    """SIGINT (Ctrl-C) and SIGTERM set the returned event instead of killing the run: the training
+    loop stops after the current step and the run writes its checkpoint and results so far."""
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def handler(signum, frame):
+            stop.set()
+            for sig, old in previous.items():  # a second signal acts as usual
+                signal.signal(sig, old)
+
+        for sig in previous:
+            signal.signal(sig, handler)
+        stop.previous = previous
+    return stop
 
 
 def load_model(path: str) -> dict:
@@ -497,6 +521,10 @@ def main(args: Args):
     obs, _ = env.reset(seed=args.seed)
     warm_start, pending, episodic_return, episodic_length, episode_returns = None, None, 0.0, 0, []
     actor_loss = torch.zeros(())
+    # the checkpoint (θ, networks; --eval-model reads it) and evaluations.csv are rewritten at every
+    # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
+    checkpoint_path, evaluations_path = f"runs/{run_name}/checkpoint.cleanrl_model", f"runs/{run_name}/evaluations.csv"
+    stop, steps_done = stop_on_signals(), 0
     progress = tqdm.trange(args.total_timesteps, desc=run_name, mininterval=2.0, miniters=1)
     for global_step in progress:
         # ALGO LOGIC: put action logic here
@@ -660,26 +688,38 @@ def main(args: Args):
             writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
             writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
             evaluations.append((global_step + 1, eval_return, eval_violation))
+            save_model(checkpoint_path, args, actor, step=global_step + 1, qf1=qf1, qf2=qf2)
+            write_evaluations(evaluations_path, evaluations)
+        steps_done = global_step + 1
+        if stop.is_set():  # SIGINT/SIGTERM
+            break
     progress.close()
+    for sig, handler in getattr(stop, "previous", {}).items():
+        signal.signal(sig, handler)
+    interrupted = steps_done < args.total_timesteps
 
     wall_time = time.time() - start_time
     outputs = {"run folder (TensorBoard events)": f"runs/{run_name}"}  # everything this run wrote
+    outputs["checkpoint (θ, networks)"] = checkpoint_path
+    save_model(checkpoint_path, args, actor, step=steps_done, qf1=qf1, qf2=qf2)
     if args.save_model:
         outputs["model"] = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
         save_model(outputs["model"], args, actor, qf1=qf1, qf2=qf2)
-    outputs["evaluations CSV"] = f"runs/{run_name}/evaluations.csv"
-    np.savetxt(outputs["evaluations CSV"], np.array(evaluations), delimiter=",", header="step,eval_return,eval_violation",
-               comments="")
+    outputs["evaluations CSV"] = evaluations_path
+    write_evaluations(evaluations_path, evaluations)
     outputs["learning curve"] = f"runs/{run_name}/learning_curve.png"
     plot_learning_curve(outputs["learning curve"], evaluations, "untrained MPC" if is_mpc else "untrained MLP actor")
-    steps = max(args.total_timesteps, 1)
+    steps = max(steps_done, 1)
     per_step_ms = {key: 1e3 * value / steps for key, value in timers.items() if key != "actor_updates"}
     for key, value in per_step_ms.items():
-        writer.add_scalar(f"time/{key}_ms_per_step", value, args.total_timesteps)
+        writer.add_scalar(f"time/{key}_ms_per_step", value, steps_done)
     writer.close()
     if mpc is not None:
         mpc.close()
     split = ", ".join(f"{key} {value:.2f}" for key, value in per_step_ms.items())
+    if interrupted:
+        print(f"{run_name}: interrupted after {steps_done} of {args.total_timesteps} steps; the last evaluation "
+              f"was at step {evaluations[-1][0]}")
     print(
         f"{run_name}: eval return {eval_return:.4f} (untrained {untrained_eval_return:.4f}), "
         f"constraint violation {eval_violation:.4g} (untrained {untrained_eval_violation:.4g}), "
@@ -689,7 +729,7 @@ def main(args: Args):
     )
     print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return {
-        "outputs": outputs, "evaluations": evaluations,
+        "outputs": outputs, "evaluations": evaluations, "interrupted": interrupted, "steps": steps_done,
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,
@@ -700,4 +740,5 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    if main(tyro.cli(Args)).get("interrupted"):
+        sys.exit(130)  # stopped by SIGINT/SIGTERM; the results so far are written

@@ -59,10 +59,13 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, 
     assert np.isfinite(result["eval_return"]) and result["eval_return"] < 0.0
 
     # the saved model evaluates (same deterministic episodes) to the same return
-    (path,) = glob.glob(f"runs/{result['run_name']}/*.cleanrl_model")
-    loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
-    assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
-    assert loaded["theta"] == pytest.approx(result["theta"])
+    # (and so does the checkpoint that every run writes; it holds the same θ and networks)
+    assert sorted(glob.glob(f"runs/{result['run_name']}/*.cleanrl_model")) == sorted(
+        [result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"]])
+    for path in (result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"]):
+        loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
+        assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
+        assert loaded["theta"] == pytest.approx(result["theta"])
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
@@ -225,3 +228,36 @@ def test_square_transform_and_bounds_keep_theta_valid():
     assert all(v >= 0.0 for v in theta.values())
     with pytest.raises(ValueError, match="no θ entry or group"):
         mpc_td3.MPCActor(actor.layer, "exp", ("nonsense=0,1",))
+
+
+@pytest.mark.parametrize("script,sig", [(mpc_td3, "SIGTERM"), (mpc_ddpg, "SIGINT")], ids=["td3-SIGTERM", "ddpg-SIGINT"])
+def test_interrupted_run_keeps_its_checkpoint_and_results(script, sig, tmp_path):
+    """SIGTERM/SIGINT stop the loop after the current step; the run writes its checkpoint (θ and
+    networks, evaluable with --eval-model), evaluations.csv and learning curve, lists them, exits 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    argv = [sys.executable, str(Path(script.__file__)), "--env", "linear_system", "--total-timesteps", "5000",
+            "--learning-starts", "50", "--actor-starts", "100", "--batch-size", "4", "--horizon", "5",
+            "--eval-episodes", "1", "--eval-frequency", "50"]
+    proc = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while not glob.glob(str(tmp_path / "runs/*/checkpoint.cleanrl_model")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    time.sleep(1.0)  # a few more steps
+    proc.send_signal(getattr(signal, sig))
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out, err)
+    assert "interrupted after" in out and "of 5000 steps" in out, out
+    (run_dir,) = glob.glob(str(tmp_path / "runs/*"))
+    for name in ("checkpoint.cleanrl_model", "evaluations.csv", "learning_curve.png"):
+        assert os.path.exists(os.path.join(run_dir, name)) and os.path.join(os.path.basename(run_dir), name) in out, name
+    checkpoint = torch.load(os.path.join(run_dir, "checkpoint.cleanrl_model"), weights_only=True)
+    assert 50 <= checkpoint["step"] < 5000 and checkpoint["script"] == script.SCRIPT
+    curve = np.loadtxt(os.path.join(run_dir, "evaluations.csv"), delimiter=",", skiprows=1, ndmin=2)
+    assert curve[0, 0] == 0 and curve.shape[0] >= 2 and curve[-1, 0] <= checkpoint["step"]
+    evaluated = script.main(script.Args(eval_model=os.path.join(run_dir, "checkpoint.cleanrl_model"), eval_episodes=1))
+    assert evaluated["theta"] == pytest.approx(checkpoint["theta"]) and np.isfinite(evaluated["eval_return"])
