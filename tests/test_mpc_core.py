@@ -319,10 +319,10 @@ def test_bad_input_raises_with_a_clear_message(linear_mpc):
         linear_mpc.solve_batch(np.zeros((4, 3)))
     with pytest.raises(ValueError, match="unknown solver 'snopt'; known solvers: ipopt, fatrop"):
         envs.make_mpc("linear_system", solver="snopt")
-    with pytest.raises(ValueError, match="unknown env 'cartpole'; known envs: linear_system, chain_mass"):
-        envs.make_env("cartpole")
+    with pytest.raises(ValueError, match="unknown env 'pendulum'; known envs: linear_system, chain_mass, hvac, cartpole"):
+        envs.make_env("pendulum")
     with pytest.raises(ValueError, match="unknown env"):
-        envs.make_mpc("cartpole")
+        envs.make_mpc("pendulum")
 
 
 # ---- envs ---------------------------------------------------------------------------------------
