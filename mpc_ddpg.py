@@ -10,6 +10,7 @@ critics and target policy smoothing (`diff mpc_ddpg.py mpc_td3.py`).
     python mpc_ddpg.py --env chain_mass
     python mpc_ddpg.py --env linear_system --actor mlp
     python mpc_ddpg.py --eval-model runs/<run>/mpc_ddpg.cleanrl_model
+    python mpc_ddpg.py --resume runs/<run>     # continue an interrupted run (Ctrl-C, SIGTERM)
 """
 
 import os
@@ -35,7 +36,7 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
-from mpc_core import MPCLayer
+from mpc_core import MPCLayer, Solution
 
 # θ groups that must stay positive (cost weights, stiffness, rest length, damping, mass)
 POSITIVE_THETA = ("q_diag", "r_diag", "k", "l", "d", "m")
@@ -61,6 +62,9 @@ class Args:
     """whether to save θ (by name) and the network weights into `runs/{run_name}`"""
     eval_model: str | None = None
     """path of a saved model: evaluate it (deterministic episodes) instead of training"""
+    resume: str | None = None
+    """folder of an interrupted run (runs/<run>): continue it from its checkpoint to its
+    total_timesteps with its saved arguments (the other options are ignored)"""
 
     # Environment and MPC
     env: Literal["chain_mass", "linear_system"] = "chain_mass"
@@ -252,6 +256,8 @@ class TargetMPCActor(nn.Module):
 class ReplayBuffer:
     """Transitions (s, a, r, s', done) plus the MPC Solutions at s and at s' (θ of that time)."""
 
+    ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
+
     def __init__(self, buffer_size, obs_dim, action_dim):
         self.obs = np.zeros((buffer_size, obs_dim))
         self.next_obs = np.zeros((buffer_size, obs_dim))
@@ -269,10 +275,96 @@ class ReplayBuffer:
         self.pos = (self.pos + 1) % self.buffer_size
         self.full = self.full or self.pos == 0
 
+    def state_dict(self) -> dict:
+        arrays = {name: torch.as_tensor(getattr(self, name)) for name in self.ARRAYS}
+        return {**arrays, "solutions": pack_solutions(self.sols + self.next_sols), "pos": self.pos, "full": self.full}
+
+    def load_state_dict(self, state: dict):
+        for name in self.ARRAYS:
+            setattr(self, name, state[name].numpy().copy())
+        sols = unpack_solutions(state["solutions"])
+        self.sols, self.next_sols = sols[: self.buffer_size], sols[self.buffer_size :]
+        self.pos, self.full = state["pos"], state["full"]
+
     def sample(self, batch_size, rng):
         idx = rng.integers(0, self.buffer_size if self.full else self.pos, size=batch_size)
         tensors = (torch.as_tensor(x[idx], dtype=torch.float32) for x in (self.obs, self.actions, self.next_obs, self.rewards, self.dones))
         return (*tensors, [self.sols[i] for i in idx], [self.next_sols[i] for i in idx])
+
+
+SOLUTION_FIELDS = [f.name for f in fields(Solution) if f.name != "_kkt"]  # _kkt: a cache
+
+
+def pack_solutions(sols: list) -> dict:
+    """Solutions (or None) as tensors and plain values, each distinct object once: per field, the
+    arrays concatenated into one float64 tensor with their shapes and dtypes, or the plain values;
+    "index" gives each entry's object (-1: None). unpack_solutions rebuilds them."""
+    index, unique, seen = [], [], {}
+    for sol in sols:
+        if sol is not None and id(sol) not in seen:
+            seen[id(sol)] = len(unique)
+            unique.append(sol)
+        index.append(-1 if sol is None else seen[id(sol)])
+    packed = {"index": index, "n": len(unique)}
+    for name in SOLUTION_FIELDS:
+        values = [getattr(sol, name) for sol in unique]
+        arrays = [np.asarray(v, dtype=np.float64).ravel() for v in values if isinstance(v, np.ndarray)]
+        packed[name] = {
+            "flat": torch.as_tensor(np.concatenate(arrays)) if arrays else torch.zeros(0, dtype=torch.float64),
+            "shapes": [list(v.shape) if isinstance(v, np.ndarray) else None for v in values],
+            "dtypes": [v.dtype.str if isinstance(v, np.ndarray) else None for v in values],
+            "values": [None if isinstance(v, np.ndarray) else v.item() if isinstance(v, np.generic) else v for v in values],
+        }
+    return packed
+
+
+def unpack_solutions(packed: dict) -> list:
+    columns = {}
+    for name in SOLUTION_FIELDS:
+        field, flat, offset, column = packed[name], packed[name]["flat"].numpy(), 0, []
+        for shape, dtype, value in zip(field["shapes"], field["dtypes"], field["values"]):
+            if shape is None:
+                column.append(value)
+            else:
+                size = int(np.prod(shape))
+                column.append(flat[offset : offset + size].reshape(shape).astype(dtype))
+                offset += size
+        columns[name] = column
+    unique = [Solution(**{name: columns[name][i] for name in SOLUTION_FIELDS}) for i in range(packed["n"])]
+    return [None if i < 0 else unique[i] for i in packed["index"]]
+
+
+def rng_states(rng: np.random.Generator, env) -> dict:
+    """The states of the random number generators that the training draws from (plain values;
+    the env's own np_random is restored by replaying its episode, see replay_env)."""
+    version, mt, gauss = random.getstate()
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"random": [version, list(mt), gauss], "numpy": [name, keys.tolist(), pos, has_gauss, cached],
+            "torch": torch.get_rng_state(), "rng": rng.bit_generator.state,
+            "action_space": env.action_space.np_random.bit_generator.state}
+
+
+def set_rng_states(states: dict, rng: np.random.Generator, env):
+    version, mt, gauss = states["random"]
+    random.setstate((version, tuple(mt), gauss))
+    name, keys, pos, has_gauss, cached = states["numpy"]
+    np.random.set_state((name, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(states["torch"])
+    rng.bit_generator.state = states["rng"]
+    env.action_space.np_random.bit_generator.state = states["action_space"]
+
+
+def replay_env(env, args: Args, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
+    """Brings a new training env to the checkpoint's state: the reset of the current episode (with
+    the seed if it is the first, else from the env's np_random state saved before that reset) and
+    the episode's actions so far; the envs are deterministic given np_random. Returns the obs."""
+    obs, _ = env.reset(seed=args.seed)
+    if episode_rng is not None:
+        env.unwrapped.np_random.bit_generator.state = episode_rng
+        obs, _ = env.reset()
+    for action in episode_actions:
+        obs, *_ = env.step(action.numpy())
+    return obs
 
 
 def masked_mean(values, mask):
@@ -341,12 +433,16 @@ def plot_learning_curve(path: str, evaluations: list[tuple[int, float, float]], 
     plt.close(fig)
 
 
-def save_model(path: str, args: Args, actor, step: int | None = None, **critics):
-    """θ (by name), the args, the env steps done and the state dicts; only tensors and plain values
-    (dict, list, str, float, int, bool, None), so that load_model can read it with weights_only=True."""
+def save_model(path: str, args: Args, actor, step: int | None = None, resume: dict | None = None, **critics):
+    """θ (by name), the args, the env steps done and the state dicts, and for a checkpoint the
+    training state that --resume reads; only tensors and plain values (dict, list, str, float,
+    int, bool, None), so that load_model can read it with weights_only=True."""
     plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(args).items()}
+    extra = {} if resume is None else {"resume": resume}
     torch.save({"script": SCRIPT, "args": plain_args, "step": step, "theta": theta_by_name(actor),
-                "actor": actor.state_dict(), **{name: critic.state_dict() for name, critic in critics.items()}}, path)
+                "actor": actor.state_dict(), **{name: critic.state_dict() for name, critic in critics.items()}, **extra},
+               path + ".tmp")
+    os.replace(path + ".tmp", path)  # a kill while writing leaves the previous file whole
 
 
 def stop_on_signals() -> threading.Event:
@@ -367,30 +463,44 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def load_model(path: str) -> dict:
+def load_model(path: str, flag: str = "--eval-model") -> dict:
     """A model saved by this script's save_model, read with weights_only=True (a pickle that would
     run code is rejected, not executed). Any other file exits with one line naming the problem."""
     if not os.path.isfile(path):
-        raise SystemExit(f"error: --eval-model {path}: no such file")
+        raise SystemExit(f"error: {flag} {path}: no such file")
     try:
         checkpoint = torch.load(path, weights_only=True)
     except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
-        raise SystemExit(f"error: --eval-model {path}: not loaded, it is not a model of tensors and plain values "
+        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
                          f"saved by {SCRIPT}.py ({type(e).__name__})") from None
     script = checkpoint.get("script") if isinstance(checkpoint, dict) else None
     if script != SCRIPT:
         origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
-        raise SystemExit(f"error: --eval-model {path}: not a model of {SCRIPT}.py, {origin}")
+        raise SystemExit(f"error: {flag} {path}: not a model of {SCRIPT}.py, {origin}")
     unknown = set(checkpoint.get("args", {})) - {f.name for f in fields(Args)}
     if unknown or not {"args", "theta", "actor"} <= set(checkpoint):
-        raise SystemExit(f"error: --eval-model {path}: a {SCRIPT}.py model of another version (unknown args {sorted(unknown)})")
+        raise SystemExit(f"error: {flag} {path}: a {SCRIPT}.py model of another version (unknown args {sorted(unknown)})")
+    return checkpoint
+
+
+def saved_args(checkpoint: dict, **changes) -> Args:
+    return Args(**{**{key: tuple(value) if isinstance(value, list) else value for key, value in checkpoint["args"].items()},
+                   **changes})
+
+
+def load_checkpoint(run_dir: str) -> dict:
+    """The checkpoint of an interrupted run of this script, with its training state."""
+    if not os.path.isdir(run_dir):
+        raise SystemExit(f"error: --resume {run_dir}: no such run folder")
+    checkpoint = load_model(os.path.join(run_dir, "checkpoint.cleanrl_model"), "--resume")
+    if not isinstance(checkpoint.get("resume"), dict):
+        raise SystemExit(f"error: --resume {run_dir}: its checkpoint has no training state (written by an older version)")
     return checkpoint
 
 
 def evaluate_saved_model(args: Args):
     checkpoint = load_model(args.eval_model)
-    saved_args = {key: tuple(value) if isinstance(value, list) else value for key, value in checkpoint["args"].items()}
-    saved = Args(**{**saved_args, "eval_model": None, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed})
+    saved = saved_args(checkpoint, eval_model=None, resume=None, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed)
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
     if isinstance(actor, MPCActor):
@@ -447,10 +557,16 @@ def validate(args: Args):
               f"updated, the run evaluates its initial policy", file=sys.stderr)
 
 
-def main(args: Args):
+def main(args: Args, stop_after: int | None = None):
+    """Trains (or --eval-model evaluates, --resume continues a run). stop_after: a test hook, the
+    run stops after this many env steps as on SIGINT."""
     validate(args)  # before anything is created
     if args.eval_model is not None:
         return evaluate_saved_model(args)
+    checkpoint = None
+    if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's step
+        checkpoint = load_checkpoint(args.resume.rstrip("/"))
+        args = saved_args(checkpoint, resume=args.resume.rstrip("/"))
     if args.theta_lr is None:
         args.theta_lr = THETA_LR[args.env]
     if args.total_timesteps is None:
@@ -474,11 +590,15 @@ def main(args: Args):
     except ValueError as e:  # --learn or --theta-bounds names that the MPC does not have
         raise SystemExit(f"error: {e}" if str(e).startswith("--") else f"error: --learn: {e}") from None
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    run_dir = f"runs/{run_name}" if checkpoint is None else args.resume
+    run_name, start_step = os.path.basename(run_dir), 0 if checkpoint is None else checkpoint["step"]
+    # a resumed run appends to the run's TensorBoard events; those of steps ≥ start_step are dropped
+    writer = SummaryWriter(run_dir, purge_step=start_step if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+        )
     is_mpc = isinstance(actor, MPCActor)
     mpc = actor.layer.mpc if is_mpc else None
     # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts
@@ -493,22 +613,68 @@ def main(args: Args):
     timers = defaultdict(float)  # seconds per phase, summed over the run
     solves = failures = 0
     degenerate = degenerate_interval = policy_gradients = 0  # degenerate policy gradients (MPCLayer.n_degenerate)
-    eval_return, eval_violation = evaluate(actor, eval_env, args)
-    untrained_eval_return, untrained_eval_violation = eval_return, eval_violation
-    evaluations = [(0, eval_return, eval_violation)]  # (env steps, return, violation): the learning curve
-    writer.add_scalar("eval/episodic_return", eval_return, 0)
-    writer.add_scalar("eval/constraint_violation", eval_violation, 0)
-    start_time = time.time()
+    networks = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf1_target": qf1_target}
+    optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    episode_rng, episode_actions = None, []  # the env's np_random before the episode's reset, its actions
 
-    # TRY NOT TO MODIFY: start the game
-    obs, _ = env.reset(seed=args.seed)
-    warm_start, pending, episodic_return, episodic_length, episode_returns = None, None, 0.0, 0, []
-    actor_loss = torch.zeros(())
+    def training_state() -> dict:
+        """Everything the next step reads (the checkpoints are written at the end of a step)."""
+        return {
+            "networks": {name: net.state_dict() for name, net in networks.items()},
+            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+            "rng": rng_states(rng, env), "replay_buffer": rb.state_dict(), "obs": torch.as_tensor(obs),
+            "episode_rng": episode_rng, "episode_actions": [torch.as_tensor(a) for a in episode_actions],
+            "warm_start": pack_solutions([warm_start]), "pending": None if pending is None else
+            {"transition": [torch.as_tensor(np.asarray(x)) for x in pending[:5]], "sol": pack_solutions([pending[5]])},
+            "timers": dict(timers), "solves": solves, "failures": failures, "degenerate": degenerate,
+            "degenerate_interval": degenerate_interval, "policy_gradients": policy_gradients,
+            "evaluations": evaluations, "episode_returns": episode_returns, "episodic_return": float(episodic_return),
+            "episodic_length": episodic_length, "actor_loss": actor_loss.item(), "wall_time": time.time() - start_time,
+        }
+
+    if checkpoint is None:
+        eval_return, eval_violation = evaluate(actor, eval_env, args)
+        evaluations = [(0, eval_return, eval_violation)]  # (env steps, return, violation): the learning curve
+        writer.add_scalar("eval/episodic_return", eval_return, 0)
+        writer.add_scalar("eval/constraint_violation", eval_violation, 0)
+        start_time = time.time()
+
+        # TRY NOT TO MODIFY: start the game
+        obs, _ = env.reset(seed=args.seed)
+        warm_start, pending, episodic_return, episodic_length, episode_returns = None, None, 0.0, 0, []
+        actor_loss = torch.zeros(())
+    else:  # --resume: the state at the end of step start_step - 1
+        state = checkpoint["resume"]
+        for name, net in networks.items():
+            net.load_state_dict(state["networks"][name])
+        for name, opt in optimizers.items():
+            opt.load_state_dict(state["optimizers"][name])
+        rb.load_state_dict(state["replay_buffer"])
+        episode_rng, episode_actions = state["episode_rng"], [a.numpy() for a in state["episode_actions"]]
+        obs = replay_env(env, args, episode_rng, state["episode_actions"])
+        if not np.array_equal(obs, state["obs"].numpy()):
+            raise SystemExit(f"error: --resume {run_dir}: the env did not replay to the checkpoint's state")
+        set_rng_states(state["rng"], rng, env)
+        (warm_start,) = unpack_solutions(state["warm_start"])
+        pending = None if state["pending"] is None else \
+            (*(x.numpy() for x in state["pending"]["transition"]), *unpack_solutions(state["pending"]["sol"]))
+        timers.update(state["timers"])
+        solves, failures, degenerate = state["solves"], state["failures"], state["degenerate"]
+        degenerate_interval, policy_gradients = state["degenerate_interval"], state["policy_gradients"]
+        evaluations = [tuple(e) for e in state["evaluations"]]
+        episode_returns, episodic_return, episodic_length = state["episode_returns"], state["episodic_return"], state["episodic_length"]
+        actor_loss, start_time = torch.tensor(state["actor_loss"]), time.time() - state["wall_time"]
+        _, eval_return, eval_violation = evaluations[-1]
+        if evaluations[-1][0] == start_step:  # logged before the checkpoint, purged with the events ≥ start_step
+            writer.add_scalar("eval/episodic_return", eval_return, start_step)
+            writer.add_scalar("eval/constraint_violation", eval_violation, start_step)
+        print(f"{run_name}: resumed at step {start_step} of {args.total_timesteps}")
+    _, untrained_eval_return, untrained_eval_violation = evaluations[0]
     # the checkpoint (θ, networks; --eval-model reads it) and evaluations.csv are rewritten at every
     # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
-    checkpoint_path, evaluations_path = f"runs/{run_name}/checkpoint.cleanrl_model", f"runs/{run_name}/evaluations.csv"
-    stop, steps_done = stop_on_signals(), 0
-    progress = tqdm.trange(args.total_timesteps, desc=run_name, mininterval=2.0, miniters=1)
+    checkpoint_path, evaluations_path = f"{run_dir}/checkpoint.cleanrl_model", f"{run_dir}/evaluations.csv"
+    stop, steps_done = stop_on_signals(), start_step
+    progress = tqdm.trange(start_step, args.total_timesteps, desc=run_name, mininterval=2.0, miniters=1)
     for global_step in progress:
         # ALGO LOGIC: put action logic here
         t0 = time.perf_counter()
@@ -534,6 +700,7 @@ def main(args: Args):
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, reward, termination, truncation, info = env.step(actions)
+        episode_actions.append(actions)
         timers["env_step"] += time.perf_counter() - t1
         episodic_return += reward
         episodic_length += 1
@@ -562,6 +729,7 @@ def main(args: Args):
             writer.add_scalar("charts/episodic_length", episodic_length, global_step)
             episode_returns.append(episodic_return)
             progress.set_postfix(ret=f"{episodic_return:.4g}", eval=f"{eval_return:.4g}")
+            episode_rng, episode_actions = env.unwrapped.np_random.bit_generator.state, []
             obs, _ = env.reset()
             warm_start, episodic_return, episodic_length = None, 0.0, 0
 
@@ -655,10 +823,10 @@ def main(args: Args):
             writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
             writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
             evaluations.append((global_step + 1, eval_return, eval_violation))
-            save_model(checkpoint_path, args, actor, step=global_step + 1, qf1=qf1)
+            save_model(checkpoint_path, args, actor, step=global_step + 1, resume=training_state(), qf1=qf1)
             write_evaluations(evaluations_path, evaluations)
         steps_done = global_step + 1
-        if stop.is_set():  # SIGINT/SIGTERM
+        if stop.is_set() or steps_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
             break
     progress.close()
     for sig, handler in getattr(stop, "previous", {}).items():
@@ -668,7 +836,7 @@ def main(args: Args):
     wall_time = time.time() - start_time
     outputs = {"run folder (TensorBoard events)": f"runs/{run_name}"}  # everything this run wrote
     outputs["checkpoint (θ, networks)"] = checkpoint_path
-    save_model(checkpoint_path, args, actor, step=steps_done, qf1=qf1)
+    save_model(checkpoint_path, args, actor, step=steps_done, resume=training_state(), qf1=qf1)
     if args.save_model:
         outputs["model"] = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
         save_model(outputs["model"], args, actor, qf1=qf1)

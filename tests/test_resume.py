@@ -1,0 +1,155 @@
+"""--resume (mpc_td3.py, mpc_ddpg.py): a run stopped at a step (the `stop_after` hook, as on SIGINT)
+and resumed from its run folder ends with the same θ, evaluations, episode returns and counters as
+the uninterrupted run with the same seed; resuming a run of the other script, or a folder without
+a (valid) checkpoint, exits with one line."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import glob
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import mpc_ddpg
+import mpc_td3
+from test_td3_ddpg import TINY
+
+# TINY with evaluations at 80 and 160. linear_system's episodes have 100 steps: a stop at 130 is in the
+# second episode (the env is replayed from its np_random state before that reset), after the actor
+# started (100), with a transition pending; one at 80 is at an evaluation in the first episode,
+# between learning_starts (50) and actor_starts; one at 40 (MLP actor) before learning_starts,
+# where the actions are env.action_space.sample()
+RESUME = {**TINY, "eval_frequency": 80}
+
+
+def same_run(resumed, full):
+    np.testing.assert_allclose(list(resumed["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
+    assert resumed["theta"] != resumed["theta_initial"] or not resumed["theta"]  # (the MLP actor has no θ)
+    assert resumed["evaluations"] == full["evaluations"]
+    assert resumed["episode_returns"] == full["episode_returns"]
+    # the networks of the final checkpoints (MLP or MPC actor, critics) are equal too
+    final = [torch.load(r["outputs"]["checkpoint (θ, networks)"], weights_only=True) for r in (resumed, full)]
+    for name in ("actor", "qf1"):
+        for key, value in final[1][name].items():
+            torch.testing.assert_close(final[0][name][key], value, rtol=0, atol=0)
+    for key in ("eval_return", "eval_violation", "solves", "failures", "policy_gradients", "degenerate_gradients", "steps"):
+        assert resumed[key] == full[key], key
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_resume_equals_the_uninterrupted_run(script, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    full = script.main(script.Args(env="linear_system", seed=3, **RESUME))
+    stopped = script.main(script.Args(env="linear_system", seed=3, **RESUME), stop_after=130)
+    assert stopped["interrupted"] and stopped["steps"] == 130
+    run_dir = f"runs/{stopped['run_name']}"
+    again = script.main(script.Args(resume=run_dir, total_timesteps=5, seed=9), stop_after=150)  # other options are ignored
+    assert again["interrupted"] and again["steps"] == 150
+    resumed = script.main(script.Args(resume=run_dir + "/"))
+    assert not resumed["interrupted"] and resumed["run_name"] == stopped["run_name"]
+    same_run(resumed, full)
+    # the learning curve and the TensorBoard scalars of the resumed run folder are the full run's
+    np.testing.assert_array_equal(np.loadtxt(f"{run_dir}/evaluations.csv", delimiter=",", skiprows=1),
+                                  np.array(full["evaluations"]))
+    runs = {}
+    for name in (full["run_name"], stopped["run_name"]):
+        acc = EventAccumulator(f"runs/{name}", size_guidance={"scalars": 0})
+        acc.Reload()
+        runs[name] = {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
+                      if not tag.startswith(("time/", "charts/SPS", "mpc/solve_time", "mpc/sensitivity_time", "mpc/batch_solve"))}
+    assert runs[full["run_name"]] == runs[stopped["run_name"]]
+
+
+@pytest.mark.parametrize("script, actor, stop_after", [(mpc_td3, "mpc", 80), (mpc_ddpg, "mpc", 80), (mpc_td3, "mlp", 40)],
+                         ids=["td3", "ddpg", "td3-mlp"])
+def test_resume_before_the_actor_starts(script, actor, stop_after, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    full = script.main(script.Args(env="linear_system", seed=4, actor=actor, **RESUME))
+    stopped = script.main(script.Args(env="linear_system", seed=4, actor=actor, **RESUME), stop_after=stop_after)
+    same_run(script.main(script.Args(resume=f"runs/{stopped['run_name']}")), full)
+
+
+def test_resume_refuses_foreign_or_missing_checkpoints(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    tiny = {**TINY, "total_timesteps": 60, "actor_starts": 0}
+    ddpg_run = f"runs/{mpc_ddpg.main(mpc_ddpg.Args(env='linear_system', **tiny), stop_after=55)['run_name']}"
+    for args, message in [
+        ((ddpg_run,), "not a model of mpc_td3.py, written by mpc_ddpg.py"),
+        (("runs/nothing",), "no such run folder"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            mpc_td3.main(mpc_td3.Args(resume=args[0]))
+        assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+    os.makedirs("runs/empty")
+    with pytest.raises(SystemExit, match="no such file"):
+        mpc_td3.main(mpc_td3.Args(resume="runs/empty"))
+    with open(f"{ddpg_run}/checkpoint.cleanrl_model", "wb") as f:
+        f.write(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="not loaded") as e:
+        mpc_ddpg.main(mpc_ddpg.Args(resume=ddpg_run))
+    assert "\n" not in str(e.value)
+
+
+def test_resume_from_the_command_line_after_sigterm(tmp_path, monkeypatch):
+    """`python mpc_td3.py --resume runs/<run>` after a real SIGTERM (at whatever step it lands)
+    finishes the run as the uninterrupted one."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    options = dict(env="linear_system", total_timesteps=400, learning_starts=50, actor_starts=100, batch_size=4,
+                   horizon=5, eval_episodes=1, eval_frequency=50)
+    script = str(Path(mpc_td3.__file__))
+    argv = [sys.executable, script] + [f"--{key.replace('_', '-')}={value}" for key, value in options.items()]
+    proc = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while not glob.glob(str(tmp_path / "runs/*/checkpoint.cleanrl_model")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out, err)
+    (run_dir,) = glob.glob("runs/*", root_dir=tmp_path)
+    step = torch.load(tmp_path / run_dir / "checkpoint.cleanrl_model", weights_only=True)["step"]
+    resumed = subprocess.run([sys.executable, script, "--resume", run_dir], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and f"resumed at step {step} of 400" in resumed.stdout, (resumed.stdout, resumed.stderr)
+    monkeypatch.chdir(tmp_path)
+    full = mpc_td3.main(mpc_td3.Args(**options))
+    checkpoint = torch.load(f"{run_dir}/checkpoint.cleanrl_model", weights_only=True)
+    assert checkpoint["step"] == 400
+    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
+    np.testing.assert_array_equal(np.loadtxt(f"{run_dir}/evaluations.csv", delimiter=",", skiprows=1),
+                                  np.array(full["evaluations"]))
+
+
+@pytest.mark.parametrize("task", ["linear_system", "chain_mass", "hvac", "cartpole"])
+def test_replay_restores_every_task_env(task):
+    """replay_env (the env part of --resume) gives a new env the state and the np_random state of
+    the old one: the same observation, and the same future under the same actions."""
+    import envs
+
+    args = mpc_td3.Args(seed=5)
+    env = envs.make_env(task)
+    actions_rng = np.random.default_rng(0)
+    env.reset(seed=args.seed)
+    for _ in range(5):
+        env.step(env.action_space.low + (env.action_space.high - env.action_space.low) * actions_rng.random(env.action_space.shape))
+    episode_rng, episode_actions = env.unwrapped.np_random.bit_generator.state, []
+    env.reset()  # a second episode, as after an episode's end
+    for _ in range(7):
+        action = env.action_space.low + (env.action_space.high - env.action_space.low) * actions_rng.random(env.action_space.shape)
+        obs, *_ = env.step(action)
+        episode_actions.append(torch.as_tensor(action))
+    replayed = envs.make_env(task)
+    np.testing.assert_array_equal(mpc_td3.replay_env(replayed, args, episode_rng, episode_actions), obs)
+    for _ in range(3):
+        action = env.action_space.sample()
+        np.testing.assert_array_equal(replayed.step(action)[0], env.step(action)[0])
+    np.testing.assert_array_equal(replayed.reset()[0], env.reset()[0])
