@@ -69,6 +69,12 @@ same episode (its own env, so the training is unchanged), the "before" of the ep
     python mpc_q_learning.py --update step --learning-rate 1e-6   # one update per step
     python mpc_q_learning.py --env chain_mass --n-mass 3 --horizon 20
     python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
+    python mpc_q_learning.py --resume runs/<run>      # continue an interrupted run (Ctrl-C, SIGTERM)
+
+Each episode's end rewrites runs/{run_name}/checkpoint.cleanrl_model (θ and the training state:
+replay buffer with its MPC solutions, warm start, RNG states, env's np_random, rows so far);
+SIGINT/SIGTERM stop the run after the current episode, write the checkpoint and the outputs
+so far and exit with 130; --resume continues to the result of the uninterrupted run.
 """
 
 import os
@@ -80,6 +86,7 @@ import csv
 import random
 import re
 import shutil
+import signal
 import sys
 import time
 from collections import deque
@@ -94,6 +101,7 @@ from tqdm import tqdm
 
 import envs
 from mpc_core import MPC, Solution
+from mpc_td3 import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
@@ -165,6 +173,9 @@ class Args:
     """save θ (by name) to runs/{run_name}/{exp_name}.cleanrl_model"""
     load_model: str | None = None
     """start from the θ saved in this file (with --total-episodes 0: evaluate it)"""
+    resume: str | None = None
+    """folder of an interrupted run (runs/<run>): continue it from its checkpoint (the end of its
+    last episode) with its saved arguments (the other options are ignored)"""
     plot: bool = False
     """draw the paper's two figures from the CSVs (PNG files in runs/{run_name}/)"""
     plot_dir: str | None = None
@@ -379,23 +390,53 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
     return [episodes_png, training_png]
 
 
-def load_model(path: str) -> dict:
+def load_model(path: str, flag: str = "--load-model") -> dict:
     """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
     run code is rejected, not executed). Any other file exits with one line naming the problem."""
     if not os.path.isfile(path):
-        raise SystemExit(f"error: --load-model {path}: no such file")
+        raise SystemExit(f"error: {flag} {path}: no such file")
     try:
         saved = torch.load(path, weights_only=True)
     except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
-        raise SystemExit(f"error: --load-model {path}: not loaded, it is not a model of tensors and plain values "
+        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
                          f"saved by {SCRIPT}.py ({type(e).__name__})") from None
     script = saved.get("script") if isinstance(saved, dict) else None
     if script != SCRIPT:
         origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
-        raise SystemExit(f"error: --load-model {path}: not a model of {SCRIPT}.py, {origin}")
+        raise SystemExit(f"error: {flag} {path}: not a model of {SCRIPT}.py, {origin}")
     if not isinstance(saved.get("theta"), dict):
-        raise SystemExit(f"error: --load-model {path}: a {SCRIPT}.py model without θ")
+        raise SystemExit(f"error: {flag} {path}: a {SCRIPT}.py model without θ")
     return saved
+
+
+def load_checkpoint(run_dir: str) -> tuple[dict, "Args"]:
+    """The checkpoint of an interrupted run of this script and the run's arguments."""
+    if not os.path.isdir(run_dir):
+        raise SystemExit(f"error: --resume {run_dir}: no such run folder")
+    checkpoint = load_model(os.path.join(run_dir, "checkpoint.cleanrl_model"), "--resume")
+    saved = checkpoint.get("args") if isinstance(checkpoint.get("resume"), dict) else None
+    unknown = sorted(set(saved) - set(Args.__dataclass_fields__)) if isinstance(saved, dict) else None
+    if unknown != []:
+        raise SystemExit(f"error: --resume {run_dir}: a {SCRIPT}.py checkpoint of another version "
+                         f"({'no training state' if unknown is None else f'unknown args {unknown}'})")
+    args = Args(**{**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()},
+                   "resume": run_dir, "load_model": None})
+    return checkpoint, args
+
+
+def pack_buffer(buffer: deque) -> dict:
+    """The replay buffer as tensors and plain values (unpack_buffer rebuilds it)."""
+    return {"obs": [torch.as_tensor(tr.obs) for tr in buffer], "action": [torch.as_tensor(tr.action) for tr in buffer],
+            "next_obs": [torch.as_tensor(tr.next_obs) for tr in buffer], "cost": [float(tr.cost) for tr in buffer],
+            "terminated": [bool(tr.terminated) for tr in buffer],
+            "solutions": pack_solutions([tr.sol_q for tr in buffer] + [tr.sol_v_next for tr in buffer])}
+
+
+def unpack_buffer(packed: dict, buffer: deque) -> None:
+    sols, n = unpack_solutions(packed["solutions"]), len(packed["cost"])
+    for i in range(n):
+        buffer.append(Transition(packed["obs"][i].numpy(), packed["action"][i].numpy(), packed["cost"][i],
+                                 packed["next_obs"][i].numpy(), packed["terminated"][i], sols[i], sols[n + i]))
 
 
 def validate(args: Args) -> None:
@@ -427,8 +468,13 @@ def validate(args: Args) -> None:
               f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
 
 
-def main(args: Args) -> dict:
+def main(args: Args, stop_after: int | None = None) -> dict:
+    """Trains (--resume: continues a run). stop_after: a test hook, the run stops after this many
+    episodes of the run as on SIGINT."""
     validate(args)
+    checkpoint = None
+    if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's episode
+        checkpoint, args = load_checkpoint(args.resume.rstrip("/"))
     saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
     defaults = ENV_DEFAULTS[args.env]
@@ -451,24 +497,30 @@ def main(args: Args) -> dict:
         mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
     except ValueError as e:  # --learn names that the env's MPC does not have
         raise SystemExit(f"error: --learn: {e}") from None
+    if checkpoint is not None:
+        saved = checkpoint
     if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
             raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
 
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
+    run_dir = os.path.join(args.runs_dir, run_name) if checkpoint is None else args.resume
+    state = None if checkpoint is None else checkpoint["resume"]
     os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
-    writer = SummaryWriter(run_dir)
+    # a resumed run appends to the run's TensorBoard events; those after the checkpoint are dropped
+    writer = SummaryWriter(run_dir, purge_step=None if state is None else state["global_step"] + 1)
     hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
-    )
+    plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
+    if state is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
+        )
     a_low, a_high = env.action_space.low, env.action_space.high
     nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
     header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
-    if args.final_eval:  # the initial θ on the final evaluation's episode: the "before" of the figure
+    if args.final_eval and state is None:  # the initial θ on the final evaluation's episode: the "before" of the figure
         rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET)
         write_csv(os.path.join(run_dir, "episodes", "initial_evaluation.csv"), header, [r[:-1] for r in rows])
         writer.add_scalar("eval/episodic_cost", float(sum(r[-2] for r in rows)), 0)
@@ -482,7 +534,42 @@ def main(args: Args) -> dict:
     episode_costs, episode_violations = [], []
     sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
     n_episodes = args.total_episodes + (1 if args.final_eval else 0)
-    for episode in tqdm(range(n_episodes), desc="episodes", disable=not args.progress_bar):
+    start_episode, rows = 0, []
+    if state is not None:  # --resume: the state at the end of episode start_episode - 1
+        start_episode, global_step = state["episode"], state["global_step"]
+        training_rows, episode_costs, episode_violations = state["training_rows"], state["episode_costs"], state["episode_violations"]
+        total_failures, total_skipped, total_clipped = state["totals"]
+        mpc.degenerate_gradients = state["degenerate_gradients"]
+        for key, value in state["timer"].items():
+            setattr(timer, key, value)
+        unpack_buffer(state["buffer"], buffer)
+        (sol_v_start,) = unpack_solutions(state["sol_v_start"])
+        env.reset(seed=args.seed)  # (the next reset draws from the saved np_random)
+        env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+        set_rng_states(state["rng"], rng, env)
+        start_time = time.time() - state["wall_time"]
+        print(f"{os.path.basename(run_dir)}: resumed at episode {start_episode} of {n_episodes}")
+
+    def save_checkpoint(episodes_done: int) -> None:
+        """θ and everything the rest of the run reads, written atomically (a kill while writing
+        leaves the previous checkpoint whole); only tensors and plain values."""
+        timer_totals = {key: getattr(timer, key) for key in ("v_solve", "q_solve", "gradient", "total", "n_gradients")}
+        training_state = {
+            "episode": episodes_done, "global_step": global_step, "training_rows": training_rows,
+            "episode_costs": episode_costs, "episode_violations": episode_violations,
+            "totals": [total_failures, total_skipped, total_clipped], "degenerate_gradients": mpc.degenerate_gradients,
+            "timer": timer_totals, "buffer": pack_buffer(buffer),
+            "sol_v_start": pack_solutions([sol_v_start]), "env_rng": env.unwrapped.np_random.bit_generator.state,
+            "rng": rng_states(rng, env), "wall_time": time.time() - start_time,
+        }
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain_args,
+                    "resume": training_state}, checkpoint_path + ".tmp")
+        os.replace(checkpoint_path + ".tmp", checkpoint_path)
+
+    checkpoint_path = os.path.join(run_dir, "checkpoint.cleanrl_model")
+    stop, episodes_done = stop_on_signals(), start_episode
+    for episode in tqdm(range(start_episode, n_episodes), desc="episodes", disable=not args.progress_bar,
+                        initial=start_episode, total=n_episodes):
         episode_start = time.perf_counter()
         learning = episode < args.total_episodes
         theta_at_start = mpc.theta
@@ -556,7 +643,7 @@ def main(args: Args) -> dict:
         n_clipped = sum(norm > args.max_grad_norm for norm in update_norms) if args.max_grad_norm > 0 else 0
         total_clipped += n_clipped
         write_csv(os.path.join(run_dir, "episodes", f"episode_{episode}.csv"), header, [r[:-1] for r in rows])
-        training_rows.append([episode, *theta_at_start, episode_cost, violations])
+        training_rows.append([episode, *theta_at_start.tolist(), episode_cost, violations])
 
         prefix = "charts" if learning else "eval"
         writer.add_scalar(f"{prefix}/episodic_return", -episode_cost, global_step)
@@ -584,19 +671,26 @@ def main(args: Args) -> dict:
             writer.add_scalar(f"theta/{name}", value, global_step)
         writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
         timer.total += time.perf_counter() - episode_start
+        episodes_done = episode + 1
+        save_checkpoint(episodes_done)
+        if stop.is_set() or episodes_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
+            break
+    for sig, handler in getattr(stop, "previous", {}).items():
+        signal.signal(sig, handler)
+    interrupted = episodes_done < n_episodes
 
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
     outputs = {  # everything this run wrote
         "run folder (TensorBoard events)": run_dir,
         f"episode CSVs, episode_0.csv ... episode_{n_episodes - 1}.csv": os.path.join(run_dir, "episodes"),
         "training CSV": os.path.join(run_dir, "training.csv"),
+        "checkpoint (θ, training state; --resume)": checkpoint_path,
     }
     if args.final_eval:
         outputs["the initial θ on the final evaluation's episode"] = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        plain = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
-        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain}, model_path)
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain_args}, model_path)
         outputs["model"] = model_path
     figures = []
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
@@ -616,7 +710,7 @@ def main(args: Args) -> dict:
     writer.close()
     env.close()
 
-    n_steps = global_step + (len(rows) if args.final_eval else 0)
+    n_steps = global_step + (len(rows) if args.final_eval and not interrupted else 0)
     solves = timer.v_solve + timer.q_solve
     rest = timer.total - solves - timer.gradient
     summary = {
@@ -628,14 +722,17 @@ def main(args: Args) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "figures": figures, "outputs": outputs,
+        "figures": figures, "outputs": outputs, "interrupted": interrupted, "episodes": episodes_done,
+        "training_rows": training_rows,
     }
     tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
     print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
-    n_train = args.total_episodes
+    n_train = min(args.total_episodes, episodes_done)
     costs_note = (f"episode cost first {episode_costs[0]:.3f}, last training {episode_costs[n_train - 1]:.3f}"
                   if n_train > 0 else "no training")
-    if args.final_eval:
+    if interrupted:
+        costs_note = f"interrupted after {episodes_done} of {n_episodes} episodes (--resume {run_dir} continues); " + costs_note
+    elif args.final_eval:
         costs_note += f", final evaluation {episode_costs[-1]:.3f}"
     print(f"{costs_note} | violations per episode "
           f"{episode_violations} | failed solves {total_failures}, degenerate gradients {mpc.degenerate_gradients}, "
@@ -649,4 +746,5 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    if main(tyro.cli(Args)).get("interrupted"):
+        sys.exit(130)  # stopped by SIGINT/SIGTERM; the results so far are written

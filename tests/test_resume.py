@@ -1,4 +1,4 @@
-"""--resume (mpc_td3.py, mpc_ddpg.py): a run stopped at a step (the `stop_after` hook, as on SIGINT)
+"""--resume (mpc_td3.py, mpc_ddpg.py; mpc_q_learning.py below): a run stopped at a step (the `stop_after` hook, as on SIGINT)
 and resumed from its run folder ends with the same θ, evaluations, episode returns and counters as
 the uninterrupted run with the same seed; resuming a run of the other script, or a folder without
 a (valid) checkpoint, exits with one line."""
@@ -153,3 +153,99 @@ def test_replay_restores_every_task_env(task):
         action = env.action_space.sample()
         np.testing.assert_array_equal(replayed.step(action)[0], env.step(action)[0])
     np.testing.assert_array_equal(replayed.reset()[0], env.reset()[0])
+
+
+# mpc_q_learning.py: the checkpoint is the end of an episode. Tiny runs (horizon 10, 15-step
+# episodes) with replay and exploration noise, so that the buffer with its MPC solutions, the
+# script's rng and the env's np_random all matter; per-episode and per-step updates.
+import mpc_q_learning as ql
+
+QL_TINY = dict(horizon=10, total_episodes=3, episode_length=15, buffer_size=30, batch_size=4, learning_starts=10,
+               exploration_noise=0.3, progress_bar=False)
+
+
+@pytest.mark.parametrize("options", [dict(update="episode", anneal_lr=True, max_grad_norm=50.0),
+                                     dict(update="step", learning_rate=1e-5)], ids=["episode", "step"])
+def test_q_learning_resume_equals_the_uninterrupted_run(options, tmp_path):
+    args = dict(QL_TINY, seed=2, **options)
+    full = ql.main(ql.Args(runs_dir=str(tmp_path / "full"), **args))
+    stopped = ql.main(ql.Args(runs_dir=str(tmp_path / "stopped"), **args), stop_after=1)
+    assert stopped["interrupted"] and stopped["episodes"] == 1 and len(stopped["training_rows"]) == 1
+    run_dir = stopped["run_dir"]
+    again = ql.main(ql.Args(resume=run_dir, total_episodes=9, seed=7), stop_after=3)  # other options are ignored
+    assert again["interrupted"] and again["episodes"] == 3
+    resumed = ql.main(ql.Args(resume=run_dir + "/"))
+    assert not resumed["interrupted"] and resumed["run_dir"] == run_dir and resumed["episodes"] == 4
+    np.testing.assert_allclose(list(resumed["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
+    assert resumed["training_rows"][-1][1:-2] != resumed["training_rows"][0][1:-2]  # θ moved
+    for key in ("training_rows", "episode_costs", "episode_violations", "failures", "skipped_updates", "n_steps"):
+        assert resumed[key] == full[key], key
+    with open(f"{run_dir}/training.csv") as a, open(f"{full['run_dir']}/training.csv") as b:
+        assert a.read() == b.read()
+    for i in range(4):
+        with open(f"{run_dir}/episodes/episode_{i}.csv") as a, open(f"{full['run_dir']}/episodes/episode_{i}.csv") as b:
+            assert a.read() == b.read()
+    runs = []
+    for path in (full["run_dir"], run_dir):
+        acc = EventAccumulator(path, size_guidance={"scalars": 0})
+        acc.Reload()
+        runs.append({tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
+                     if tag.startswith(("theta/", "charts/episodic", "eval/", "losses/"))})
+    assert runs[0] == runs[1]
+
+
+def test_q_learning_resume_from_the_command_line_after_sigterm(tmp_path):
+    """`python mpc_q_learning.py --resume runs/<run>` after a real SIGTERM (sent once the first
+    checkpoint exists; the run stops after the episode it is in) finishes the run as the
+    uninterrupted one."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    options = dict(horizon=10, total_episodes=8, episode_length=15, buffer_size=30, batch_size=4, learning_starts=10,
+                   exploration_noise=0.3)
+    script = str(Path(ql.__file__))
+    argv = [sys.executable, script, "--no-progress-bar"] + [f"--{key.replace('_', '-')}={value}" for key, value in options.items()]
+    proc = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while not glob.glob(str(tmp_path / "runs/*/checkpoint.cleanrl_model")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out, err)
+    (run_dir,) = glob.glob("runs/*", root_dir=tmp_path)
+    episode = torch.load(tmp_path / run_dir / "checkpoint.cleanrl_model", weights_only=True)["resume"]["episode"]
+    assert 1 <= episode < 9 and "interrupted after" in out
+    resumed = subprocess.run([sys.executable, script, "--resume", run_dir, "--no-progress-bar"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and f"resumed at episode {episode} of 9" in resumed.stdout, (resumed.stdout, resumed.stderr)
+    full = ql.main(ql.Args(runs_dir=str(tmp_path / "full"), progress_bar=False, **options))
+    checkpoint = torch.load(tmp_path / run_dir / "checkpoint.cleanrl_model", weights_only=True)
+    assert checkpoint["resume"]["episode"] == 9
+    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
+    with open(tmp_path / run_dir / "training.csv") as a, open(f"{full['run_dir']}/training.csv") as b:
+        assert a.read() == b.read()
+
+
+def test_q_learning_resume_refuses_foreign_missing_or_corrupt_checkpoints(tmp_path):
+    def refused(run_dir, message):
+        with pytest.raises(SystemExit) as e:
+            ql.main(ql.Args(resume=str(run_dir)))
+        assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+    refused(tmp_path / "nothing", "no such run folder")
+    os.makedirs(tmp_path / "empty")
+    refused(tmp_path / "empty", "no such file")
+    for name, content, message in [
+        ("td3", {"script": "mpc_td3", "theta": {}, "args": {}}, "not a model of mpc_q_learning.py, written by mpc_td3.py"),
+        ("model", {"script": "mpc_q_learning", "theta": {"V0_0": 0.0}, "args": {"seed": 1}}, "of another version"),
+        ("foreign", {"weights": torch.zeros(2)}, "it has no 'script' field"),
+    ]:
+        os.makedirs(tmp_path / name)
+        torch.save(content, tmp_path / name / "checkpoint.cleanrl_model")
+        refused(tmp_path / name, message)
+    os.makedirs(tmp_path / "corrupt")
+    (tmp_path / "corrupt" / "checkpoint.cleanrl_model").write_bytes(b"not a checkpoint")
+    refused(tmp_path / "corrupt", "not loaded")
