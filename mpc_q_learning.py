@@ -58,7 +58,8 @@ Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/t
 `--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
 cost and the number of steps with a constraint violation; the extra last row (episode =
 total_episodes) is the final evaluation of the learned θ (no learning, no noise, fixed seed),
-as episode_30 in the paper's figures.
+as episode_30 in the paper's figures; episodes/initial_evaluation.csv is the initial θ on that
+same episode (its own env, so the training is unchanged), the "before" of the episodes figure.
 
     python mpc_q_learning.py --plot                         # the paper's case study
     python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
@@ -68,6 +69,12 @@ as episode_30 in the paper's figures.
     python mpc_q_learning.py --update step --learning-rate 1e-6   # one update per step
     python mpc_q_learning.py --env chain_mass --n-mass 3 --horizon 20
     python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
+    python mpc_q_learning.py --resume runs/<run>      # continue an interrupted run (Ctrl-C, SIGTERM)
+
+Each episode's end rewrites runs/{run_name}/checkpoint.cleanrl_model (θ and the training state:
+replay buffer with its MPC solutions, warm start, RNG states, env's np_random, rows so far);
+SIGINT/SIGTERM stop the run after the current episode, write the checkpoint and the outputs
+so far and exit with 130; --resume continues to the result of the uninterrupted run.
 """
 
 import os
@@ -79,6 +86,8 @@ import csv
 import random
 import re
 import shutil
+import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -92,8 +101,10 @@ from tqdm import tqdm
 
 import envs
 from mpc_core import MPC, Solution
+from mpc_td3 import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
 
 # Per-env defaults used when the corresponding Args field is None.
 ENV_DEFAULTS = {
@@ -109,7 +120,7 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment (env disturbances, exploration noise, replay sampling)"""
-    env: str = "linear_system"
+    env: Literal["linear_system", "chain_mass"] = "linear_system"
     """the task: linear_system (the paper's case study) or chain_mass"""
     n_mass: int = 3
     """chain_mass only: number of balls"""
@@ -122,8 +133,8 @@ class Args:
     authors' env does (--no-cost-at-successor: L(s, a), the MDP as the paper writes it)"""
     horizon: int | None = None
     """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
-    solver: str = "ipopt"
-    """NLP solver of the MPC: ipopt or fatrop"""
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    """NLP solver of the MPC"""
     learn: tuple[str, ...] | None = None
     """learnable θ blocks passed to the env's make_mpc (None: V0 b f A B for linear_system,
     Q R k l d for chain_mass)"""
@@ -162,6 +173,9 @@ class Args:
     """save θ (by name) to runs/{run_name}/{exp_name}.cleanrl_model"""
     load_model: str | None = None
     """start from the θ saved in this file (with --total-episodes 0: evaluate it)"""
+    resume: str | None = None
+    """folder of an interrupted run (runs/<run>): continue it from its checkpoint (the end of its
+    last episode) with its saved arguments (the other options are ignored)"""
     plot: bool = False
     """draw the paper's two figures from the CSVs (PNG files in runs/{run_name}/)"""
     plot_dir: str | None = None
@@ -268,10 +282,31 @@ def write_csv(path: str, header: list[str], rows: list[list]) -> None:
         writer.writerows(rows)
 
 
-def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
-    """The paper's two figures from the run's CSVs: episodes first/last and θ evolution.
-    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b)."""
-    hlines = hlines or {}
+def greedy_episode(mpc: MPC, env, seed: int) -> list[list]:
+    """One episode of the greedy policy π_θ (no learning, no noise) from env.reset(seed=seed):
+    rows [k, *s, *a, L, violated]; a separate env, so that it changes nothing in the training."""
+    obs, _ = env.reset(seed=seed)
+    sol, rows, done = mpc.solve(obs), [], False
+    while not done:
+        next_obs, _, terminated, truncated, info = env.step(sol.u0)
+        rows.append([len(rows), *obs, *sol.u0, info["stage_cost"], info["constraint_violation"] > 0.0])
+        done = terminated or truncated
+        if not done:
+            obs, sol = next_obs, mpc.solve(next_obs, warm_start=mpc.shift(sol))
+    return rows
+
+
+def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
+             bounds: dict[str, tuple[float, float]] | None = None) -> list[str]:
+    """The paper's two figures from the run's CSVs.
+
+    Episodes: the initial θ and the learned θ on the same episode (the final evaluation's initial
+    state and disturbances, no exploration; episodes/initial_evaluation.csv and the last episode),
+    else the first and the last episode. Training: each θ group (as the change from its initial
+    value where that is small against the values), the violating steps and the cost per episode.
+    hlines: dashed reference lines by panel (a state column such as x_0, or a θ group such as b);
+    bounds: (lower, upper) state constraints by state column, drawn in red."""
+    hlines, bounds = hlines or {}, bounds or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -283,25 +318,35 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
 
     training = read(os.path.join(run_dir, "training.csv"))
     episodes = training["episode"].astype(int)
-    first, last = (read(os.path.join(run_dir, "episodes", f"episode_{i}.csv")) for i in (episodes[0], episodes[-1]))
+    initial_path = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
+    last = read(os.path.join(run_dir, "episodes", f"episode_{episodes[-1]}.csv"))
+    if os.path.exists(initial_path):
+        first = read(initial_path)
+        labels = ("initial θ", f"learned θ (after {episodes[-1]} episodes)")
+    else:
+        first = read(os.path.join(run_dir, "episodes", f"episode_{episodes[0]}.csv"))
+        labels = (f"episode {episodes[0]}", f"episode {episodes[-1]}")
     states = [c for c in first if re.fullmatch(r"x_\d+", c)]
     inputs = [c for c in first if re.fullmatch(r"u(_\d+)?", c)]
     state_panels = [[c] for c in states] if len(states) <= 4 else [states]
     panels = state_panels + [inputs, ["cost"]]
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(7, 1.8 * len(panels)))
     for ax, cols in zip(axes, panels):
-        for data, color, label in ((first, "C0", f"episode {episodes[0]}"), (last, "C1", f"episode {episodes[-1]}")):
+        for data, color, label in ((first, "C0", labels[0]), (last, "C1", labels[1])):
             for j, c in enumerate(cols):
                 ax.plot(data["k"], data[c], color=color, alpha=1.0 if j == 0 else 0.6,
                         label=label if j == 0 else None)
         ax.set_ylabel(cols[0] if len(cols) == 1 else ("states" if cols is states else "inputs"))
-        if len(cols) == 1 and cols[0] in hlines:
+        if len(cols) == 1 and cols[0] in bounds:
+            for b, name in zip(bounds[cols[0]], ("lower", "upper")):
+                ax.axhline(b, color="C3", linestyle="-", linewidth=1.0, label="state constraint" if name == "lower" else None)
+        if len(cols) == 1 and cols[0] in hlines and cols[0] not in bounds:
             ax.axhline(hlines[cols[0]], color="k", linestyle="--", linewidth=0.8)
         ax.grid(True)
     axes[-1].set_yscale("log")
     axes[-1].set_ylabel("L")
     axes[-1].set_xlabel("k")
-    axes[0].legend()
+    axes[0].legend(fontsize="small")
     fig.tight_layout()
     episodes_png = os.path.join(run_dir, "episodes_before_after.png")
     fig.savefig(episodes_png, dpi=120)
@@ -311,18 +356,30 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     groups: dict[str, list[str]] = {}
     for c in theta_cols:
         groups.setdefault(re.sub(r"(_\d+)+$", "", c), []).append(c)
-    fig, axes = plt.subplots(len(groups) + 1, 1, sharex=True, figsize=(7, 1.8 * (len(groups) + 1)))
+    extra = ["violations"] if "violations" in training else []
+    fig, axes = plt.subplots(len(groups) + len(extra) + 1, 1, sharex=True,
+                             figsize=(7, 1.8 * (len(groups) + len(extra) + 1)))
     for ax, (base, cols) in zip(axes, groups.items()):
+        initial = np.array([training[c][0] for c in cols])
+        change = max(float(np.max(np.abs(training[c] - training[c][0]))) for c in cols)
+        relative = np.ptp(initial) > 3 * change  # the change would be hard to see at the values' scale
         for c in cols:
-            ax.plot(episodes, training[c], label=c)
-        ax.set_ylabel(base)
-        if base in hlines:
-            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8)
+            ax.plot(episodes, training[c] - training[c][0] if relative else training[c], label=c)
+        ax.set_ylabel(f"{base} − {base}(0)" if relative else base)
+        if base in hlines and not relative:
+            ax.axhline(hlines[base], color="k", linestyle="--", linewidth=0.8,
+                       label="mean disturbance" if base == "b" else None)
         ax.grid(True)
         if len(cols) <= 6:
             ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.0, 0.5))
+    if extra:
+        axes[-2].bar(episodes, training["violations"], color="C3")
+        axes[-2].set_ylabel("violating steps")
+        axes[-2].grid(True)
     axes[-1].plot(episodes, training["cost"])
     axes[-1].set_yscale("log")
+    axes[-1].yaxis.set_major_locator(matplotlib.ticker.LogLocator(numticks=5))
+    axes[-1].yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[-1].set_ylabel("J (episode cost)")
     axes[-1].set_xlabel("episode")
     axes[-1].grid(True)
@@ -333,24 +390,97 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None) -> list[str]:
     return [episodes_png, training_png]
 
 
-def main(args: Args) -> dict:
+def load_model(path: str, flag: str = "--load-model") -> dict:
+    """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
+    run code is rejected, not executed). Any other file exits with one line naming the problem."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {flag} {path}: no such file")
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
+    script = saved.get("script") if isinstance(saved, dict) else None
+    if script != SCRIPT:
+        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: {flag} {path}: not a model of {SCRIPT}.py, {origin}")
+    if not isinstance(saved.get("theta"), dict):
+        raise SystemExit(f"error: {flag} {path}: a {SCRIPT}.py model without θ")
+    return saved
+
+
+def load_checkpoint(run_dir: str) -> tuple[dict, "Args"]:
+    """The checkpoint of an interrupted run of this script and the run's arguments."""
+    if not os.path.isdir(run_dir):
+        raise SystemExit(f"error: --resume {run_dir}: no such run folder")
+    checkpoint = load_model(os.path.join(run_dir, "checkpoint.cleanrl_model"), "--resume")
+    saved = checkpoint.get("args") if isinstance(checkpoint.get("resume"), dict) else None
+    unknown = sorted(set(saved) - set(Args.__dataclass_fields__)) if isinstance(saved, dict) else None
+    if unknown != []:
+        raise SystemExit(f"error: --resume {run_dir}: a {SCRIPT}.py checkpoint of another version "
+                         f"({'no training state' if unknown is None else f'unknown args {unknown}'})")
+    args = Args(**{**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()},
+                   "resume": run_dir, "load_model": None})
+    return checkpoint, args
+
+
+def pack_buffer(buffer: deque) -> dict:
+    """The replay buffer as tensors and plain values (unpack_buffer rebuilds it)."""
+    return {"obs": [torch.as_tensor(tr.obs) for tr in buffer], "action": [torch.as_tensor(tr.action) for tr in buffer],
+            "next_obs": [torch.as_tensor(tr.next_obs) for tr in buffer], "cost": [float(tr.cost) for tr in buffer],
+            "terminated": [bool(tr.terminated) for tr in buffer],
+            "solutions": pack_solutions([tr.sol_q for tr in buffer] + [tr.sol_v_next for tr in buffer])}
+
+
+def unpack_buffer(packed: dict, buffer: deque) -> None:
+    sols, n = unpack_solutions(packed["solutions"]), len(packed["cost"])
+    for i in range(n):
+        buffer.append(Transition(packed["obs"][i].numpy(), packed["action"][i].numpy(), packed["cost"][i],
+                                 packed["next_obs"][i].numpy(), packed["terminated"][i], sols[i], sols[n + i]))
+
+
+def validate(args: Args) -> None:
+    """Checks the arguments before anything is created: exits with one line naming the first bad
+    argument and its allowed range. Warns (one line) when replay never reaches learning_starts."""
+    checks = [
+        ("--seed", args.seed >= 0, "≥ 0"),
+        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
+        ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
+        ("--gamma", 0 < args.gamma <= 1, "in (0, 1]"),
+        ("--total-episodes", args.total_episodes >= 0, "≥ 0"),
+        ("--episode-length", args.episode_length >= 1, "≥ 1"),
+        ("--learning-rate", args.learning_rate is None or args.learning_rate > 0, "> 0"),
+        ("--max-grad-norm", args.max_grad_norm >= 0, "≥ 0 (0: no clipping)"),
+        ("--buffer-size", args.buffer_size >= 0, "≥ 0 (0: no replay)"),
+        ("--batch-size", args.batch_size >= 1, "≥ 1"),
+        ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
+        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        ("--exploration-noise-final", args.exploration_noise_final is None or args.exploration_noise_final >= 0, "≥ 0"),
+        ("--exploration-fraction", 0 <= args.exploration_fraction <= 1, "in [0, 1]"),
+    ]
+    for flag, ok, allowed in checks:
+        if not ok:
+            raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
+    if args.total_episodes == 0 and not args.final_eval:
+        raise SystemExit("error: --total-episodes 0 with --no-final-eval runs nothing (give episodes or keep the final evaluation)")
+    if args.buffer_size > 0 and args.total_episodes * args.episode_length <= args.learning_starts:
+        print(f"warning: --total-episodes {args.total_episodes} × --episode-length {args.episode_length} ≤ "
+              f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
+
+
+def main(args: Args, stop_after: int | None = None) -> dict:
+    """Trains (--resume: continues a run). stop_after: a test hook, the run stops after this many
+    episodes of the run as on SIGINT."""
+    validate(args)
+    checkpoint = None
+    if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's episode
+        checkpoint, args = load_checkpoint(args.resume.rstrip("/"))
+    saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
-    if args.env not in ENV_DEFAULTS:
-        raise ValueError(f"unknown env {args.env!r}; known envs: {', '.join(ENV_DEFAULTS)}")
     defaults = ENV_DEFAULTS[args.env]
-    horizon = args.horizon or defaults["horizon"]
+    horizon = args.horizon if args.horizon is not None else defaults["horizon"]
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
     learn = args.learn or defaults["learn"]
-    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
-    writer = SummaryWriter(run_dir)
-    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
-    )
-
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -363,13 +493,38 @@ def main(args: Args) -> dict:
         env_kwargs.update(violation_cost=args.violation_cost, cost_at_successor=args.cost_at_successor)
     mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
     env = envs.make_env(args.env, **env_kwargs)
-    mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
-    if args.load_model:
-        saved = torch.load(args.load_model, weights_only=False)
+    try:
+        mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+    except ValueError as e:  # --learn names that the env's MPC does not have
+        raise SystemExit(f"error: --learn: {e}") from None
+    if checkpoint is not None:
+        saved = checkpoint
+    if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
-            raise ValueError(f"{args.load_model} holds θ entries {list(saved['theta'])}, the MPC has {mpc.theta_names}")
+            raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
+
+    run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name) if checkpoint is None else args.resume
+    state = None if checkpoint is None else checkpoint["resume"]
+    os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
+    # a resumed run appends to the run's TensorBoard events; those after the checkpoint are dropped
+    writer = SummaryWriter(run_dir, purge_step=None if state is None else state["global_step"] + 1)
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
+    plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
+    if state is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
+        )
     a_low, a_high = env.action_space.low, env.action_space.high
+    nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
+    header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
+    if args.final_eval and state is None:  # the initial θ on the final evaluation's episode: the "before" of the figure
+        rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET)
+        write_csv(os.path.join(run_dir, "episodes", "initial_evaluation.csv"), header, [r[:-1] for r in rows])
+        writer.add_scalar("eval/episodic_cost", float(sum(r[-2] for r in rows)), 0)
+        writer.add_scalar("eval/constraint_violations", int(sum(r[-1] for r in rows)), 0)
 
     # TRY NOT TO MODIFY: start the game
     start_time = time.time()
@@ -379,7 +534,42 @@ def main(args: Args) -> dict:
     episode_costs, episode_violations = [], []
     sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
     n_episodes = args.total_episodes + (1 if args.final_eval else 0)
-    for episode in tqdm(range(n_episodes), desc="episodes", disable=not args.progress_bar):
+    start_episode, rows = 0, []
+    if state is not None:  # --resume: the state at the end of episode start_episode - 1
+        start_episode, global_step = state["episode"], state["global_step"]
+        training_rows, episode_costs, episode_violations = state["training_rows"], state["episode_costs"], state["episode_violations"]
+        total_failures, total_skipped, total_clipped = state["totals"]
+        mpc.degenerate_gradients = state["degenerate_gradients"]
+        for key, value in state["timer"].items():
+            setattr(timer, key, value)
+        unpack_buffer(state["buffer"], buffer)
+        (sol_v_start,) = unpack_solutions(state["sol_v_start"])
+        env.reset(seed=args.seed)  # (the next reset draws from the saved np_random)
+        env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+        set_rng_states(state["rng"], rng, env)
+        start_time = time.time() - state["wall_time"]
+        print(f"{os.path.basename(run_dir)}: resumed at episode {start_episode} of {n_episodes}")
+
+    def save_checkpoint(episodes_done: int) -> None:
+        """θ and everything the rest of the run reads, written atomically (a kill while writing
+        leaves the previous checkpoint whole); only tensors and plain values."""
+        timer_totals = {key: getattr(timer, key) for key in ("v_solve", "q_solve", "gradient", "total", "n_gradients")}
+        training_state = {
+            "episode": episodes_done, "global_step": global_step, "training_rows": training_rows,
+            "episode_costs": episode_costs, "episode_violations": episode_violations,
+            "totals": [total_failures, total_skipped, total_clipped], "degenerate_gradients": mpc.degenerate_gradients,
+            "timer": timer_totals, "buffer": pack_buffer(buffer),
+            "sol_v_start": pack_solutions([sol_v_start]), "env_rng": env.unwrapped.np_random.bit_generator.state,
+            "rng": rng_states(rng, env), "wall_time": time.time() - start_time,
+        }
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain_args,
+                    "resume": training_state}, checkpoint_path + ".tmp")
+        os.replace(checkpoint_path + ".tmp", checkpoint_path)
+
+    checkpoint_path = os.path.join(run_dir, "checkpoint.cleanrl_model")
+    stop, episodes_done = stop_on_signals(), start_episode
+    for episode in tqdm(range(start_episode, n_episodes), desc="episodes", disable=not args.progress_bar,
+                        initial=start_episode, total=n_episodes):
         episode_start = time.perf_counter()
         learning = episode < args.total_episodes
         theta_at_start = mpc.theta
@@ -452,10 +642,8 @@ def main(args: Args) -> dict:
         total_skipped += n_skipped
         n_clipped = sum(norm > args.max_grad_norm for norm in update_norms) if args.max_grad_norm > 0 else 0
         total_clipped += n_clipped
-        nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
-        header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
         write_csv(os.path.join(run_dir, "episodes", f"episode_{episode}.csv"), header, [r[:-1] for r in rows])
-        training_rows.append([episode, *theta_at_start, episode_cost, violations])
+        training_rows.append([episode, *theta_at_start.tolist(), episode_cost, violations])
 
         prefix = "charts" if learning else "eval"
         writer.add_scalar(f"{prefix}/episodic_return", -episode_cost, global_step)
@@ -483,28 +671,46 @@ def main(args: Args) -> dict:
             writer.add_scalar(f"theta/{name}", value, global_step)
         writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
         timer.total += time.perf_counter() - episode_start
+        episodes_done = episode + 1
+        save_checkpoint(episodes_done)
+        if stop.is_set() or episodes_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
+            break
+    for sig, handler in getattr(stop, "previous", {}).items():
+        signal.signal(sig, handler)
+    interrupted = episodes_done < n_episodes
 
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
+    outputs = {  # everything this run wrote
+        "run folder (TensorBoard events)": run_dir,
+        f"episode CSVs, episode_0.csv ... episode_{n_episodes - 1}.csv": os.path.join(run_dir, "episodes"),
+        "training CSV": os.path.join(run_dir, "training.csv"),
+        "checkpoint (θ, training state; --resume)": checkpoint_path,
+    }
+    if args.final_eval:
+        outputs["the initial θ on the final evaluation's episode"] = os.path.join(run_dir, "episodes", "initial_evaluation.csv")
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        torch.save({"theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": hyperparameters}, model_path)
-        print(f"model saved to {model_path}")
+        torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain_args}, model_path)
+        outputs["model"] = model_path
     figures = []
     if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
         from envs import linear_system
 
-        hlines = {"x_0": 0.0, "b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} \
+        hlines = {"b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} if args.env == "linear_system" else {}
+        bounds = {f"x_{i}": (lo, hi) for i, (lo, hi) in enumerate(zip(linear_system.S_LB, linear_system.S_UB))} \
             if args.env == "linear_system" else {}
-        figures = plot_run(run_dir, hlines)
+        figures = plot_run(run_dir, hlines, bounds)
         if args.plot_dir:
             os.makedirs(args.plot_dir, exist_ok=True)
             for path in figures + [os.path.join(run_dir, "training.csv")]:
                 shutil.copy(path, args.plot_dir)
             figures += [os.path.join(args.plot_dir, os.path.basename(path)) for path in figures]
+            outputs["copy of the training CSV"] = os.path.join(args.plot_dir, "training.csv")
+        outputs.update({f"figure {i + 1}": path for i, path in enumerate(figures)})
     writer.close()
     env.close()
 
-    n_steps = global_step + (len(rows) if args.final_eval else 0)
+    n_steps = global_step + (len(rows) if args.final_eval and not interrupted else 0)
     solves = timer.v_solve + timer.q_solve
     rest = timer.total - solves - timer.gradient
     summary = {
@@ -516,14 +722,17 @@ def main(args: Args) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "figures": figures,
+        "figures": figures, "outputs": outputs, "interrupted": interrupted, "episodes": episodes_done,
+        "training_rows": training_rows,
     }
     tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
     print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
-    n_train = args.total_episodes
+    n_train = min(args.total_episodes, episodes_done)
     costs_note = (f"episode cost first {episode_costs[0]:.3f}, last training {episode_costs[n_train - 1]:.3f}"
                   if n_train > 0 else "no training")
-    if args.final_eval:
+    if interrupted:
+        costs_note = f"interrupted after {episodes_done} of {n_episodes} episodes (--resume {run_dir} continues); " + costs_note
+    elif args.final_eval:
         costs_note += f", final evaluation {episode_costs[-1]:.3f}"
     print(f"{costs_note} | violations per episode "
           f"{episode_violations} | failed solves {total_failures}, degenerate gradients {mpc.degenerate_gradients}, "
@@ -532,8 +741,10 @@ def main(args: Args) -> dict:
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
           f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "
           f"wall time {summary['wall_time']:.1f} s")
+    print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return summary
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    if main(tyro.cli(Args)).get("interrupted"):
+        sys.exit(130)  # stopped by SIGINT/SIGTERM; the results so far are written
