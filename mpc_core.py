@@ -274,10 +274,9 @@ class ActiveSet:
     lam_g: np.ndarray
     polished: bool = False
     degenerate: bool = False
-    full_lu: Any = None  # sparse LU of the full masked KKT matrix (fallback path), once computed
-    full_factorized: bool = False
+    matrix: Any = None  # the full masked KKT matrix (fallback path), once assembled
+    full_lu: Any = None  # its sparse LU
     regularized: bool = False  # full_lu factorizes the regularized matrix (K singular)
-    matrix: Any = None  # the full masked KKT matrix the LU factorizes
     counted: bool = False  # already counted in MPC.degenerate_gradients
 
     @property
@@ -800,8 +799,7 @@ class MPC:
             if polished is None:  # re-solve tightly (IPOPT, warm) and polish from there
                 refined = self._solve_nlp(sol.kind, "ipopt", sol.P, sol, tol=REFINE_TOL)
                 if refined.success:
-                    g_ref = np.asarray(prob.constraints(refined.w, refined.P)[0]).ravel()
-                    classes = _classify(prob, refined.w, refined.lam_x, g_ref, refined.lam_g, self.active_set_tol)
+                    classes = _classify(prob, refined.w, refined.lam_x, refined.g, refined.lam_g, self.active_set_tol)
                     polished = self._polish(prob, refined, *classes[:4], fixed_active)
             if polished is None:
                 kkt.degenerate = True  # no consistent active set found: best effort at the rule's guess
@@ -844,7 +842,7 @@ class MPC:
                 np.asarray(prob.stationarity(w, lam_g, sol.P)).ravel() * guess.free,
                 np.where(guess.keep_rows, g_val - target, 0.0)])
             K = stages.matrix(stages.blocks(w, lam_g, sol.P), guess.mask)
-            step, _, _ = _solve_kkt(K, -residual, prob.nw)
+            step, _ = _solve_kkt(K, -residual, prob.nw)
             w_new, lam_new = w + step[:prob.nw], lam_g + step[prob.nw:]
             g_new = np.asarray(prob.constraints(w_new, sol.P)[0]).ravel()
             lam_x = -np.asarray(prob.stationarity(w_new, lam_new, sol.P)).ravel() * ~guess.free
@@ -876,12 +874,11 @@ class MPC:
         """Factorize the full masked KKT matrix of `sol` (stage-wise assembly) once; a singular
         matrix is regularized (and the solution marked degenerate)."""
         kkt = self.active_set(sol)
-        if not kkt.full_factorized:
+        if kkt.matrix is None:
             prob = self._problems[sol.kind]
             stages = prob.stage_kkt(self.jit)
             kkt.matrix = stages.matrix(stages.blocks(kkt.w, kkt.lam_g, sol.P), kkt.mask)
             kkt.full_lu, kkt.regularized = _factorize(kkt.matrix, prob.nw)
-            kkt.full_factorized = True
         return kkt
 
     def _policy_sensitivity(self, sol: Solution, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -901,7 +898,7 @@ class MPC:
             return zeros
         stages = prob.stage_kkt(self.jit)
         result = None
-        if not kkt.full_factorized:
+        if kkt.matrix is None:  # Riccati, unless an earlier call found a singular stage block
             fn = stages.compiled_sensitivity(m)
             g_theta, g_s = (np.asarray(o) for o in fn(kkt.w, kkt.lam_g, sol.P, kkt.mask, V))
             if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
@@ -1620,11 +1617,10 @@ def _refined_solve(K: sp.csc_matrix, lu: Any, rhs: np.ndarray, regularized: bool
     return y, regularized or ill
 
 
-def _solve_kkt(K: sp.csc_matrix, rhs: np.ndarray, n_primal: int) -> tuple[np.ndarray, Any, bool]:
-    """Solve K y = rhs by `_factorize` and `_refined_solve`: (y, lu, degenerate)."""
+def _solve_kkt(K: sp.csc_matrix, rhs: np.ndarray, n_primal: int) -> tuple[np.ndarray, bool]:
+    """Solve K y = rhs by `_factorize` and `_refined_solve`: (y, degenerate)."""
     lu, regularized = _factorize(K, n_primal)
-    y, degenerate = _refined_solve(K, lu, rhs, regularized)
-    return y, lu, degenerate
+    return _refined_solve(K, lu, rhs, regularized)
 
 
 # --------------------------------------------------------------------------------------

@@ -12,26 +12,11 @@ import pytest
 import torch
 
 from mpc_core import MPC, MPCLayer, ParametricOCP
+from test_mpc_core import central_fd, rel_err  # the same FD step (1e-5) and error measure
 
 N = 8
-FD_STEP = 1e-5
 SOLVER_TOL = 1e-11
 MAX_REL_ERR = 1e-4
-
-
-def rel_err(analytic: np.ndarray, fd: np.ndarray) -> float:
-    scale = np.abs(fd).max()
-    err = np.abs(analytic - fd).max()
-    return err / scale if scale > 1e-6 else err
-
-
-def central_fd(fun, x0: np.ndarray, h: float = FD_STEP) -> np.ndarray:
-    cols = []
-    for i in range(x0.size):
-        e = np.zeros_like(x0)
-        e[i] = h
-        cols.append((np.atleast_1d(fun(x0 + e)) - np.atleast_1d(fun(x0 - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 def forecast_mpc(**options) -> MPC:
