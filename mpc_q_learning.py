@@ -6,7 +6,7 @@ The MPC scheme is the function approximator (Gros & Zanon 2020):
 L is a COST and the MPC minimizes it, so the TD error and the semi-gradient step on ½δ²
 (the target treated as fixed) read
     δ = L + γ V_θ(s+) − Q_θ(s, a),      θ ← θ + α δ ∇θQ_θ(s, a),
-with L the env's cost of the step (L(s, a), or L(s+, a) with --cost-at-successor).
+with L the env's cost of the step (L(s, a), or L(s+, a) with the env option cost_at_successor=True).
 ∇θQ is the gradient of the Lagrangian at the Q-solution (no extra solve, no finite differences).
 
 The defaults are the paper's case study with the paper's stated settings: env linear_system,
@@ -14,8 +14,9 @@ N = 40, γ = 0.9 (the same γ in the MPC and in δ), θ = (V0, b, f, A, B) from 
 values, 30 episodes × 100 steps, α = 1e-4, no exploration, one update per episode with the mean
 of δ ∇θQ over its steps. The env's cost is the one of the authors' code that made the paper's
 figures (the paper's text does not state the true system's cost; envs/linear_system.py): a
-violation costs 100 per violated side (--violation-cost indicator), charged at the state after
-the step, L(s+, a) (--cost-at-successor; δ then uses that L).
+violation costs 100 per violated side (env option violation_cost=indicator), charged at the state
+after the step, L(s+, a) (cost_at_successor=True; δ then uses that L): linear_system's
+RL_DEFAULTS.q_learning.env_options, overridden by --env-kwargs.
 Measured with the defaults, seeds 1-5 (22-27 s each): violating steps per episode
     seed 1: 46, 49, then 0          seed 2: 42, 29, then 0          seed 3: 41, 48, 1, 0, 1, then 0
     seed 4: 32, 35, 6, 0, 0, 1, then 0                              seed 5: 34, 38, then 0
@@ -24,11 +25,11 @@ none in episodes 6-29 nor in the final evaluation; b_0 → -0.095, -0.077, -0.07
 4.9-8.2 (episode 29); f → f_0 0.002-0.004, f_1 0.004-0.005, f_2 -0.004 to -0.006.
 Deviations from the paper, measured:
     - the cost of the true system is the authors' code's, not the paper's text. With
-      ½·wᵀ·violation (--violation-cost penalty --no-cost-at-successor) the paper's settings do
+      ½·wᵀ·violation (--env-kwargs violation_cost=penalty cost_at_successor=False) the paper's settings do
       not learn (seed 1: 33-53 violating steps in every episode, b_0 = -0.0018 after 30
       episodes, cost 81.9 → 93.2): the first update direction mean(δ ∇θQ) has norm 2.8 and
       moves b_0 by +1.9e-4, the wrong way; with the indicator its norm is 261 (b_0: -0.013).
-      With the indicator charged at s, L(s, a) as the paper's MDP reads (--no-cost-at-successor),
+      With the indicator charged at s, L(s, a) as the paper's MDP reads (--env-kwargs cost_at_successor=False),
       the violations also go after two updates (seeds 1-5: 46/18, 41/10, 40/19, 32/12, 33/20 in
       episodes 0/1, then 0), but the first update is larger (norm 578, b_0: -0.038), b_0
       overshoots to -0.101 to -0.166 and the episode cost plateaus at 12-40: each violation is
@@ -43,7 +44,7 @@ Deviations from the paper, measured:
     - IPOPT instead of acados, and the authors' code's small differences (V0 starts at 1e-3,
       the mean over 98 of the 100 transitions) were not measured.
 The variant that learns with the paper's continuous penalty (the former defaults):
-    --violation-cost penalty --no-cost-at-successor --learning-rate 2e-2 --anneal-lr
+    --env-kwargs violation_cost=penalty cost_at_successor=False --learning-rate 2e-2 --anneal-lr
     --max-grad-norm 1 --exploration-noise 0.3
 α annealed linearly towards 0 (α_e = α (1 - e/30)), each update direction clipped to norm 1
 (the first 2-8 updates, whose violations give norms of 2-9), Gaussian exploration noise of std
@@ -63,11 +64,11 @@ same episode (its own env, so the training is unchanged), the "before" of the ep
 
     python mpc_q_learning.py --plot                         # the paper's case study
     python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
-    python mpc_q_learning.py --no-cost-at-successor         # L(s, a), as the paper's MDP reads
-    python mpc_q_learning.py --violation-cost penalty --no-cost-at-successor --learning-rate 2e-2 \
+    python mpc_q_learning.py --env-kwargs cost_at_successor=False      # L(s, a), as the paper's MDP reads
+    python mpc_q_learning.py --env-kwargs violation_cost=penalty cost_at_successor=False --learning-rate 2e-2 \
         --anneal-lr --max-grad-norm 1 --exploration-noise 0.3   # continuous penalty, tuned
     python mpc_q_learning.py --update step --learning-rate 1e-6   # one update per step
-    python mpc_q_learning.py --env chain_mass --n-mass 3 --horizon 20
+    python mpc_q_learning.py --env chain_mass --env-kwargs n_mass=4     # any task with RL_DEFAULTS.q_learning
     python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
     python mpc_q_learning.py --resume runs/<run>      # continue an interrupted run (Ctrl-C, SIGTERM)
 
@@ -106,12 +107,8 @@ from mpc_td3 import pack_solutions, rng_states, set_rng_states, stop_on_signals,
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
 
-# Per-env defaults used when the corresponding Args field is None.
-ENV_DEFAULTS = {
-    "linear_system": dict(horizon=40, learning_rate=1e-4, learn=("V0", "b", "f", "A", "B"), length_kwarg="max_steps"),
-    "chain_mass": dict(horizon=20, learning_rate=0.1, learn=("Q", "R", "k", "l", "d"),
-                       length_kwarg="max_episode_steps"),
-}
+# the tasks that declare Q-learning defaults (envs/<task>.py RL_DEFAULTS.q_learning)
+TaskName = Literal[tuple(name for name in envs.TASKS if envs.rl_defaults(name).q_learning is not None)]
 
 
 @dataclass
@@ -120,33 +117,27 @@ class Args:
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment (env disturbances, exploration noise, replay sampling)"""
-    env: Literal["linear_system", "chain_mass"] = "linear_system"
-    """the task: linear_system (the paper's case study) or chain_mass"""
-    n_mass: int = 3
-    """chain_mass only: number of balls"""
-    violation_cost: Literal["indicator", "penalty"] = "indicator"
-    """linear_system only: the env's cost of a state-constraint violation, 'indicator' (100 per
-    violated side, the authors' code that made the paper's figures) or 'penalty' (½·wᵀ·violation,
-    w = 100, the paper's stage cost); see envs/linear_system.py"""
-    cost_at_successor: bool = True
-    """linear_system only: charge the stage cost at the state after the step, L(s+, a), as the
-    authors' env does (--no-cost-at-successor: L(s, a), the MDP as the paper writes it)"""
+    env: TaskName = "linear_system"
+    """the task (envs/; linear_system is the paper's case study); the options left at None take the
+    task's defaults, envs/<task>.py RL_DEFAULTS.q_learning"""
+    env_kwargs: tuple[str, ...] = ()
+    """task options key=value, given to the task's env and/or make_mpc, whichever takes them; they
+    override the task's Q-learning env options (RL_DEFAULTS.q_learning.env_options), e.g.
+    violation_cost=penalty cost_at_successor=False on linear_system (the paper's MDP as written)"""
     horizon: int | None = None
-    """MPC horizon N (None: 40 for linear_system, 20 for chain_mass)"""
+    """MPC horizon N"""
     solver: Literal["ipopt", "fatrop"] = "ipopt"
     """NLP solver of the MPC"""
     learn: tuple[str, ...] | None = None
-    """learnable θ blocks passed to the env's make_mpc (None: V0 b f A B for linear_system,
-    Q R k l d for chain_mass)"""
+    """learnable θ blocks passed to the env's make_mpc"""
     gamma: float = 0.9
     """discount factor (of the TD target and of the MPC cost)"""
     total_episodes: int = 30
     """number of training episodes"""
-    episode_length: int = 100
+    episode_length: int | None = None
     """environment steps per episode"""
     learning_rate: float | None = None
-    """initial step size α of θ ← θ + α δ ∇θQ (None: the paper's 1e-4 for linear_system, 0.1 for
-    chain_mass)"""
+    """initial step size α of θ ← θ + α δ ∇θQ"""
     anneal_lr: bool = False
     """anneal α linearly per episode: α_e = α (1 − e / total_episodes)"""
     max_grad_norm: float = 0.0
@@ -203,6 +194,7 @@ class Transition:
 class Timer:
     """Accumulated wall time [s] of the pieces of a step."""
 
+    task: str  # whose mpc_inputs turn observations into the MPC's inputs
     v_solve: float = 0.0
     q_solve: float = 0.0
     gradient: float = 0.0
@@ -211,9 +203,9 @@ class Timer:
     solve_times: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
 
-    def solve(self, mpc: MPC, kind: str, *args, **kwargs) -> Solution:
+    def solve(self, mpc: MPC, kind: str, obs: np.ndarray, **kwargs) -> Solution:
         t0 = time.perf_counter()
-        sol = mpc.solve(*args, **kwargs)
+        sol = solve_at(mpc, self.task, obs, **kwargs)
         elapsed = time.perf_counter() - t0
         if kind == "V":
             self.v_solve += elapsed
@@ -222,6 +214,12 @@ class Timer:
         self.solve_times.append(sol.solve_time)
         self.iterations.append(sol.iterations)
         return sol
+
+
+def solve_at(mpc: MPC, task: str, obs: np.ndarray, **kwargs) -> Solution:
+    """The MPC's solve at an observation, whose task's mpc_inputs give the state and stage parameters."""
+    state, p_stage = envs.mpc_inputs(task, obs, mpc.N)
+    return mpc.solve(state, p_stage=p_stage, **kwargs)
 
 
 def td_error(mpc: MPC, tr: Transition, gamma: float, timer: Timer) -> tuple[float, np.ndarray] | None:
@@ -282,17 +280,18 @@ def write_csv(path: str, header: list[str], rows: list[list]) -> None:
         writer.writerows(rows)
 
 
-def greedy_episode(mpc: MPC, env, seed: int) -> list[list]:
+def greedy_episode(mpc: MPC, env, seed: int, task: str) -> list[list]:
     """One episode of the greedy policy π_θ (no learning, no noise) from env.reset(seed=seed):
-    rows [k, *s, *a, L, violated]; a separate env, so that it changes nothing in the training."""
+    rows [k, *s, *a, L, violated] (s: the MPC's state); a separate env, so that it changes nothing in the training."""
     obs, _ = env.reset(seed=seed)
-    sol, rows, done = mpc.solve(obs), [], False
+    sol, rows, done = solve_at(mpc, task, obs), [], False
     while not done:
         next_obs, _, terminated, truncated, info = env.step(sol.u0)
-        rows.append([len(rows), *obs, *sol.u0, info["stage_cost"], info["constraint_violation"] > 0.0])
+        rows.append([len(rows), *envs.mpc_inputs(task, obs, mpc.N)[0], *sol.u0, info["stage_cost"],
+                     info["constraint_violation"] > 0.0])
         done = terminated or truncated
         if not done:
-            obs, sol = next_obs, mpc.solve(next_obs, warm_start=mpc.shift(sol))
+            obs, sol = next_obs, solve_at(mpc, task, next_obs, warm_start=mpc.shift(sol))
     return rows
 
 
@@ -444,11 +443,10 @@ def validate(args: Args) -> None:
     argument and its allowed range. Warns (one line) when replay never reaches learning_starts."""
     checks = [
         ("--seed", args.seed >= 0, "≥ 0"),
-        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
         ("--gamma", 0 < args.gamma <= 1, "in (0, 1]"),
         ("--total-episodes", args.total_episodes >= 0, "≥ 0"),
-        ("--episode-length", args.episode_length >= 1, "≥ 1"),
+        ("--episode-length", args.episode_length is None or args.episode_length >= 1, "≥ 1"),
         ("--learning-rate", args.learning_rate is None or args.learning_rate > 0, "> 0"),
         ("--max-grad-norm", args.max_grad_norm >= 0, "≥ 0 (0: no clipping)"),
         ("--buffer-size", args.buffer_size >= 0, "≥ 0 (0: no replay)"),
@@ -463,8 +461,13 @@ def validate(args: Args) -> None:
             raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
     if args.total_episodes == 0 and not args.final_eval:
         raise SystemExit("error: --total-episodes 0 with --no-final-eval runs nothing (give episodes or keep the final evaluation)")
-    if args.buffer_size > 0 and args.total_episodes * args.episode_length <= args.learning_starts:
-        print(f"warning: --total-episodes {args.total_episodes} × --episode-length {args.episode_length} ≤ "
+    try:
+        envs.parse_options(args.env, args.env_kwargs)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    episode_length = args.episode_length or envs.rl_defaults(args.env).q_learning.episode_length
+    if args.buffer_size > 0 and args.total_episodes * episode_length <= args.learning_starts:
+        print(f"warning: --total-episodes {args.total_episodes} × --episode-length {episode_length} ≤ "
               f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
 
 
@@ -477,22 +480,23 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         checkpoint, args = load_checkpoint(args.resume.rstrip("/"))
     saved = load_model(args.load_model) if args.load_model else None  # before anything is created
     torch.set_num_threads(1)
-    defaults = ENV_DEFAULTS[args.env]
-    horizon = args.horizon if args.horizon is not None else defaults["horizon"]
-    learning_rate = args.learning_rate if args.learning_rate is not None else defaults["learning_rate"]
-    learn = args.learn or defaults["learn"]
+    task = envs.rl_defaults(args.env)
+    defaults = task.q_learning
+    horizon = args.horizon if args.horizon is not None else defaults.horizon
+    learning_rate = args.learning_rate if args.learning_rate is not None else defaults.learning_rate
+    learn = args.learn or defaults.learn
+    episode_length = args.episode_length or defaults.episode_length
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
-    env_kwargs = {defaults["length_kwarg"]: args.episode_length}
-    if args.env == "chain_mass":
-        env_kwargs["n_mass"] = args.n_mass
-    else:
-        env_kwargs.update(violation_cost=args.violation_cost, cost_at_successor=args.cost_at_successor)
-    mpc_kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
-    env = envs.make_env(args.env, **env_kwargs)
+    env_kwargs, mpc_kwargs = envs.parse_options(args.env, args.env_kwargs)
+    env_kwargs = {task.episode_length_option: episode_length, **defaults.env_options, **env_kwargs}
+    try:
+        env = envs.make_env(args.env, **env_kwargs)
+    except ValueError as e:  # a task option that the env rejects
+        raise SystemExit(f"error: --env-kwargs: {e}") from None
     try:
         mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
     except ValueError as e:  # --learn names that the env's MPC does not have
@@ -510,7 +514,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
     # a resumed run appends to the run's TensorBoard events; those after the checkpoint are dropped
     writer = SummaryWriter(run_dir, purge_step=None if state is None else state["global_step"] + 1)
-    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn}
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn,
+                       "episode_length": episode_length}
     plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
     if state is None:
         writer.add_text(
@@ -518,17 +523,17 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in hyperparameters.items()])),
         )
     a_low, a_high = env.action_space.low, env.action_space.high
-    nx, nu = env.observation_space.shape[0], env.action_space.shape[0]
+    nx, nu = mpc.nx, env.action_space.shape[0]
     header = ["k", *[f"x_{i}" for i in range(nx)], *(["u"] if nu == 1 else [f"u_{i}" for i in range(nu)]), "cost"]
     if args.final_eval and state is None:  # the initial θ on the final evaluation's episode: the "before" of the figure
-        rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET)
+        rows = greedy_episode(mpc, envs.make_env(args.env, **env_kwargs), args.seed + EVAL_SEED_OFFSET, args.env)
         write_csv(os.path.join(run_dir, "episodes", "initial_evaluation.csv"), header, [r[:-1] for r in rows])
         writer.add_scalar("eval/episodic_cost", float(sum(r[-2] for r in rows)), 0)
         writer.add_scalar("eval/constraint_violations", int(sum(r[-1] for r in rows)), 0)
 
     # TRY NOT TO MODIFY: start the game
     start_time = time.time()
-    timer = Timer()
+    timer = Timer(task=args.env)
     buffer: deque[Transition] = deque(maxlen=max(args.buffer_size, 1))
     training_rows, global_step, total_failures, total_skipped, total_clipped = [], 0, 0, 0, 0
     episode_costs, episode_violations = [], []
@@ -610,7 +615,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             sol_v_next = timer.solve(mpc, "V", next_obs, warm_start=mpc.shift(sol_v))
             n_failures += int(not sol_q.success) + int(not sol_v_next.success)
             tr = Transition(obs, action, info["stage_cost"], next_obs, terminated, sol_q, sol_v_next)
-            rows.append([len(rows), *obs, *action, info["stage_cost"], info["constraint_violation"] > 0.0])
+            state = envs.mpc_inputs(args.env, obs, horizon)[0]
+            rows.append([len(rows), *state, *action, info["stage_cost"], info["constraint_violation"] > 0.0])
 
             if learning and args.buffer_size > 0:
                 buffer.append(tr)
@@ -693,13 +699,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         torch.save({"script": SCRIPT, "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "args": plain_args}, model_path)
         outputs["model"] = model_path
     figures = []
-    if args.plot:  # linear_system: the bound s_0 ≥ 0 and the mean disturbance, which b_0 should learn
-        from envs import linear_system
-
-        hlines = {"b": float(np.mean([linear_system.E_LOW, linear_system.E_HIGH]))} if args.env == "linear_system" else {}
-        bounds = {f"x_{i}": (lo, hi) for i, (lo, hi) in enumerate(zip(linear_system.S_LB, linear_system.S_UB))} \
-            if args.env == "linear_system" else {}
-        figures = plot_run(run_dir, hlines, bounds)
+    if args.plot:  # the task's reference lines (linear_system: the mean disturbance, which b_0 should learn) and bounds
+        figures = plot_run(run_dir, defaults.plot_lines, defaults.plot_bounds)
         if args.plot_dir:
             os.makedirs(args.plot_dir, exist_ok=True)
             for path in figures + [os.path.join(run_dir, "training.csv")]:

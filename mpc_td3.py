@@ -14,7 +14,7 @@ algorithm with CleanRL's MLP actor as a baseline.
 Results table (3 seeds, same budget; the untrained MPC is the evaluation at step 0, or
 `--total-timesteps 0`; every run evaluates on the same episodes, env seeds eval_seed + i):
 
-    for env in chain_mass linear_system; do for seed in 1 2 3; do
+    for env in chain_mass linear_system hvac cartpole; do for seed in 1 2 3; do
         python mpc_td3.py --env $env --seed $seed
         python mpc_ddpg.py --env $env --seed $seed
         python mpc_td3.py --env $env --seed $seed --actor mlp
@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -46,18 +46,10 @@ from torch.utils.tensorboard import SummaryWriter
 import envs
 from mpc_core import MPCLayer, Solution
 
-# θ groups that must stay positive (cost weights, stiffness, rest length, damping, mass)
-POSITIVE_THETA = ("q_diag", "r_diag", "k", "l", "d", "m")
-# learnable θ groups per env when --learn is not given
-DEFAULT_LEARN = {"chain_mass": ("k", "d"), "linear_system": ("V0", "b", "f", "A", "B")}
-# θ learning rates per env: relative steps of 0.1 % on chain_mass's exp-parameterized springs;
-# linear_system's θ (signed, unscaled, on an open-loop unstable plant) needs smaller steps
-THETA_LR = {"chain_mass": 1e-3, "linear_system": 1e-4}
-# training budgets per env [env steps]: chain_mass needs about 4500 actor steps
-TOTAL_TIMESTEPS = {"chain_mass": 6000, "linear_system": 3000}
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
+TaskName = Literal[tuple(envs.TASKS)]  # any registered task (envs/__init__.py)
 
 
 @dataclass
@@ -75,16 +67,16 @@ class Args:
     total_timesteps with its saved arguments (the other options are ignored)"""
 
     # Environment and MPC
-    env: Literal["chain_mass", "linear_system"] = "chain_mass"
-    """the task (envs/)"""
-    n_mass: int = 3
-    """chain_mass: number of balls (fixed and end ball included)"""
-    horizon: int = 10
+    env: TaskName = "chain_mass"
+    """the task (envs/); the options left at None take the task's defaults, envs/<task>.py RL_DEFAULTS"""
+    env_kwargs: tuple[str, ...] = ()
+    """task options key=value, given to the task's env and/or make_mpc, whichever takes them (e.g. n_mass=5 on chain_mass)"""
+    horizon: int | None = None
     """MPC horizon N"""
     learn: tuple[str, ...] | None = None
-    """learnable θ groups passed to envs.make_mpc (None: chain_mass k d, the springs and dampers; linear_system V0 b f A B)"""
+    """learnable θ groups passed to envs.make_mpc"""
     solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
-    """NLP solver of the MPC (None: the env's make_mpc default, sqp_hpipm on chain_mass, ipopt on linear_system)"""
+    """NLP solver of the MPC"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -95,16 +87,16 @@ class Args:
     """the actor: the MPC (θ learned) or CleanRL's MLP (baseline)"""
     theta_transform: Literal["exp", "square"] = "exp"
     """keeps the positive θ entries positive: θ = exp(raw) or θ = raw²"""
-    theta_bounds: tuple[str, ...] = ()
-    """optional box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
+    theta_bounds: tuple[str, ...] | None = None
+    """box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
 
     # Algorithm specific arguments
     total_timesteps: int | None = None
-    """total timesteps of the experiments (None: the env's budget, 6000 on chain_mass, 3000 on linear_system)"""
+    """total timesteps of the experiments"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
-    """the learning rate of the MPC actor's raw θ (None: the env's, 1e-3 on chain_mass, 1e-4 on linear_system)"""
+    """the learning rate of the MPC actor's raw θ"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float = 0.9
@@ -133,7 +125,7 @@ class Args:
     noise_clip: float = 0.5
     """noise clip parameter of the Target Policy Smoothing Regularization"""
     reward_scale: float = 1.0
-    """rewards are multiplied by this before they are stored (chain_mass costs are ~1e-3 per step)"""
+    """rewards are multiplied by this before they are stored"""
 
     # Evaluation
     eval_frequency: int = 500
@@ -145,17 +137,25 @@ class Args:
     """evaluation episodes use env seeds eval_seed, eval_seed + 1, ... (the same for every run)"""
 
 
+def with_task_defaults(args: Args) -> Args:
+    """args with each option left at None set to the task's default (envs.rl_defaults)."""
+    task = envs.rl_defaults(args.env)
+    defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
+                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr}
+    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
+
+
 def make_env(args: Args):
-    return envs.make_env(args.env, **({"n_mass": args.n_mass} if args.env == "chain_mass" else {}))
+    env_kwargs, _ = envs.parse_options(args.env, args.env_kwargs)
+    return envs.make_env(args.env, **env_kwargs)
 
 
 def make_mpc(args: Args):
-    learn = DEFAULT_LEARN[args.env] if args.learn is None else args.learn
-    kwargs = {"n_mass": args.n_mass} if args.env == "chain_mass" else {}
+    _, mpc_kwargs = envs.parse_options(args.env, args.env_kwargs)
     if args.solver is not None:
-        kwargs["solver"] = args.solver
-    return envs.make_mpc(args.env, N=args.horizon, learn=learn,
-                         tol=args.mpc_tol, max_iter=args.mpc_max_iter, **kwargs)
+        mpc_kwargs["solver"] = args.solver
+    return envs.make_mpc(args.env, N=args.horizon, learn=args.learn,
+                         tol=args.mpc_tol, max_iter=args.mpc_max_iter, **mpc_kwargs)
 
 
 # ALGO LOGIC: initialize agent here:
@@ -201,17 +201,18 @@ class Actor(nn.Module):
 class MPCActor(nn.Module):
     """π_θ(s) = u0*(s; θ), θ = transform(theta_raw); the optimizer acts on theta_raw.
 
-    Positive groups (POSITIVE_THETA) use θ = exp(raw) or raw², the others θ = raw. Box bounds
-    are kept by projecting raw after each optimizer step. warm_starts: one Solution per row.
+    The task's positive groups (RL_DEFAULTS.positive) use θ = exp(raw) or raw², the others θ = raw.
+    Box bounds are kept by projecting raw after each optimizer step. The task's mpc_inputs turns
+    each observation into the MPC's state and stage parameters. warm_starts: one Solution per row.
     """
 
-    def __init__(self, layer: MPCLayer, transform: str, bounds: tuple[str, ...]):
+    def __init__(self, layer: MPCLayer, task: str, transform: str, bounds: tuple[str, ...]):
         super().__init__()
         mpc = layer.mpc
-        self.layer, self.transform, self.names = layer, transform, mpc.theta_names
+        self.layer, self.task, self.transform, self.names = layer, task, transform, mpc.theta_names
         sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
         group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
-        self.register_buffer("positive", torch.tensor(np.isin(group, POSITIVE_THETA)))
+        self.register_buffer("positive", torch.tensor(np.isin(group, envs.rl_defaults(task).positive)))
         lb, ub = np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf)
         for bound in bounds:
             name, values = bound.split("=")
@@ -240,8 +241,16 @@ class MPCActor(nn.Module):
         with torch.no_grad():
             self.theta_raw.copy_(torch.clamp(self.theta_raw, self.raw_lb, self.raw_ub))
 
+    def mpc_inputs(self, obs):
+        """Observations (B, n_obs) -> the MPC's states (B, nx) and stage parameters (B, N + 1, n) or None."""
+        inputs = [envs.mpc_inputs(self.task, row, self.layer.mpc.N) for row in obs.double().numpy()]
+        p_stage = None if inputs[0][1] is None else np.stack([p for _, p in inputs])
+        return torch.as_tensor(np.stack([state for state, _ in inputs])), p_stage
+
     def forward(self, obs, warm_starts=None, theta=None):
-        actions = self.layer(obs.double(), theta=self.theta() if theta is None else theta, warm_starts=warm_starts)
+        states, p_stage = self.mpc_inputs(obs)
+        actions = self.layer(states, theta=self.theta() if theta is None else theta, warm_starts=warm_starts,
+                             p_stage=p_stage)
         self.last_success = torch.tensor([sol.success for sol in self.layer.last_solutions])
         return actions.float()
 
@@ -415,7 +424,7 @@ def build_actor(args: Args, env):
         target_actor = Actor(env)
         target_actor.load_state_dict(actor.state_dict())
         return actor, target_actor
-    actor = MPCActor(MPCLayer(make_mpc(args), workers=args.workers), args.theta_transform, args.theta_bounds)
+    actor = MPCActor(MPCLayer(make_mpc(args), workers=args.workers), args.env, args.theta_transform, args.theta_bounds)
     return actor, TargetMPCActor(actor)
 
 
@@ -512,7 +521,8 @@ def load_checkpoint(run_dir: str) -> dict:
 
 def evaluate_saved_model(args: Args):
     checkpoint = load_model(args.eval_model)
-    saved = saved_args(checkpoint, eval_model=None, resume=None, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed)
+    saved = with_task_defaults(saved_args(checkpoint, eval_model=None, resume=None, eval_episodes=args.eval_episodes,
+                                          eval_seed=args.eval_seed))
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
     if isinstance(actor, MPCActor):
@@ -530,8 +540,7 @@ def validate(args: Args):
     argument and its allowed range. Warns (one line) when the run is too short for the actor to learn."""
     checks = [
         ("--seed", args.seed >= 0, "≥ 0"),
-        ("--n-mass", args.n_mass >= 3, "≥ 3 (the fixed ball, at least one free ball, the end ball)"),
-        ("--horizon", args.horizon >= 1, "≥ 1"),
+        ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
         ("--mpc-tol", args.mpc_tol > 0, "> 0"),
         ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
         ("--workers", args.workers >= 1, "≥ 1"),
@@ -555,7 +564,7 @@ def validate(args: Args):
     for flag, ok, allowed in checks:
         if not ok:
             raise SystemExit(f"error: {flag} must be {allowed}, got {getattr(args, flag[2:].replace('-', '_'))!r}")
-    for bound in args.theta_bounds:
+    for bound in args.theta_bounds or ():
         name, _, values = bound.partition("=")
         try:
             lo, hi = (float(v) for v in values.split(","))
@@ -563,7 +572,11 @@ def validate(args: Args):
             lo = hi = float("nan")
         if not name or not lo <= hi:
             raise SystemExit(f"error: --theta-bounds {bound!r} must read name=lo,hi with lo ≤ hi (e.g. l=0.02,0.06)")
-    total = TOTAL_TIMESTEPS[args.env] if args.total_timesteps is None else args.total_timesteps
+    try:
+        envs.parse_options(args.env, args.env_kwargs)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    total = with_task_defaults(args).total_timesteps
     starts, flag = (max(args.actor_starts, args.learning_starts), "--actor-starts") if args.actor == "mpc" \
         else (args.learning_starts, "--learning-starts")
     if args.eval_model is None and 0 < total <= starts + 1:  # the actor updates at steps > starts
@@ -581,10 +594,7 @@ def main(args: Args, stop_after: int | None = None):
     if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's step
         checkpoint = load_checkpoint(args.resume.rstrip("/"))
         args = saved_args(checkpoint, resume=args.resume.rstrip("/"))
-    if args.theta_lr is None:
-        args.theta_lr = THETA_LR[args.env]
-    if args.total_timesteps is None:
-        args.total_timesteps = TOTAL_TIMESTEPS[args.env]
+    args = with_task_defaults(args)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -594,7 +604,10 @@ def main(args: Args, stop_after: int | None = None):
     rng = np.random.default_rng(args.seed)
 
     # env setup
-    env, eval_env = make_env(args), make_env(args)
+    try:
+        env, eval_env = make_env(args), make_env(args)
+    except ValueError as e:  # a task option that the env rejects
+        raise SystemExit(f"error: --env-kwargs: {e}") from None
     env.action_space.seed(args.seed)
     action_low, action_high = env.action_space.low, env.action_space.high
     action_scale = torch.as_tensor((action_high - action_low) / 2.0, dtype=torch.float32)

@@ -74,7 +74,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
-import mpc_td3  # noqa: E402  (the TD3 defaults: horizon, learnable θ, tolerance, noise)
+import mpc_td3  # noqa: E402  (the TD3 defaults: tolerance, noise; the tasks' defaults: envs.rl_defaults)
 from envs import chain_mass, linear_system  # noqa: E402
 
 # ---- constants ---------------------------------------------------------------------------------
@@ -110,8 +110,8 @@ class Args:
     """states per task (closed-loop states, probes near state bounds included)"""
     tols: tuple[float, ...] = TOLS
     """solver tolerances of the MPC under test"""
-    horizon: int = _TD3.horizon
-    """MPC horizon N (default: mpc_td3.py's)"""
+    horizon: int | None = None
+    """MPC horizon N (None: mpc_td3.py's default, the task's envs.rl_defaults(task).horizon)"""
     ref_tols: tuple[float, ...] = REF_TOLS
     """IPOPT tolerances of the finite-difference reference (per state the tightest at which every FD solve
     converges is used)"""
@@ -163,7 +163,7 @@ def _chain_probe(s: np.ndarray, offset: float, n_mass: int) -> np.ndarray:
 
 def make_task(name: str) -> Task:
     """The benchmark's task `name` with mpc_td3.py's default MPC settings."""
-    n_mass = _TD3.n_mass
+    n_mass = chain_mass.N_MASS_DEFAULT
     if name == "linear_system":
         return Task(name, "linear_system", {}, {}, _linear_margins, _linear_probe, (ISSUE_STATE,))
     if name == "chain_mass":
@@ -178,15 +178,16 @@ def make_task(name: str) -> Task:
 
 def make_mpc(task: Task, horizon: int, tol: float, reference: bool = False) -> Any:
     """The task's MPC with mpc_td3.py's defaults at `tol`; reference: IPOPT at `tol`, exact bounds."""
-    learn = mpc_td3.DEFAULT_LEARN[task.env]
+    task_defaults = envs.rl_defaults(task.env)
+    learn = task_defaults.learn
     kwargs: dict[str, Any] = dict(task.mpc_kwargs)
     if reference:
         kwargs.update(solver="ipopt", tol=tol, max_iter=REF_MAX_ITER, fallback=False,
                       solver_options={"ipopt.bound_relax_factor": 0.0, "ipopt.acceptable_iter": 0})
     else:
         kwargs.update(tol=tol, max_iter=_TD3.mpc_max_iter)
-        if _TD3.solver is not None:
-            kwargs["solver"] = _TD3.solver
+        if task_defaults.solver is not None:
+            kwargs["solver"] = task_defaults.solver
     return envs.make_mpc(task.env, N=horizon, learn=learn, **kwargs)
 
 
@@ -351,9 +352,10 @@ def benchmark_task(name: str, args: Args) -> list[dict[str, Any]]:
     """Per-state rows of one task for every tolerance of args.tols."""
     task = make_task(name)
     rng = np.random.default_rng([args.seed, TASKS.index(name)])  # a task's states do not depend on --tasks
-    mpc_loop = make_mpc(task, args.horizon, _TD3.mpc_tol)
-    refs = [make_mpc(task, args.horizon, tol, reference=True) for tol in sorted(args.ref_tols)]
-    mpcs = {tol: make_mpc(task, args.horizon, tol) for tol in args.tols}
+    horizon = args.horizon or envs.rl_defaults(task.env).horizon
+    mpc_loop = make_mpc(task, horizon, _TD3.mpc_tol)
+    refs = [make_mpc(task, horizon, tol, reference=True) for tol in sorted(args.ref_tols)]
+    mpcs = {tol: make_mpc(task, horizon, tol) for tol in args.tols}
     states = benchmark_states(task, mpc_loop, args.n_states, rng, args.seed)
     rows = []
     for index, state in enumerate(states):
@@ -426,7 +428,7 @@ def main(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
         rows += benchmark_task(name, args)
         print(f"{name}: {args.n_states} states done ({time.time() - t_start:.0f} s)", flush=True)
     summary = summarize(rows, min(args.ref_tols))
-    print(f"\nrelative error ‖J − J_fd‖_max / max(‖J_fd‖_max, {ERR_FLOOR:g}), N = {args.horizon}, "
+    print(f"\nrelative error ‖J − J_fd‖_max / max(‖J_fd‖_max, {ERR_FLOOR:g}), N = {args.horizon or 'mpc_td3.py default'}, "
           f"reference IPOPT tol {min(args.ref_tols):g}..{max(args.ref_tols):g}, h = {FD_REL_STEP:g}·max(|θ|, 1)")
     print_table(summary)
     if args.out:

@@ -26,6 +26,8 @@ import casadi as ca
 import gymnasium
 import numpy as np
 
+from envs import QLearningDefaults, TaskDefaults
+
 DT_S = 0.05  # step [s]
 N_SUBSTEPS = 2  # RK4 substeps per step
 N_STEPS = 100  # steps per episode (5 s)
@@ -121,7 +123,7 @@ THETA_INITIAL = {
 
 
 def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("q_diag", "r", "m", "l"),
-             theta0: dict | None = None, **options: Any):
+             gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """Swing-up MPC with the nominal pole (no friction), multiple shooting with RK4.
 
         min Σ_k ½(x_kᵀ diag(q) x_k + r u_k²) DT_S + terminal_scale · ½ x_Nᵀ diag(q) x_N DT_S
@@ -149,6 +151,18 @@ def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("q_diag
         terminal_cost=par["terminal_scale"] * quadratic * DT_S,
         u_lb=[-F_MAX_N], u_ub=[F_MAX_N],
         h=ca.vertcat(x[0] - P_MAX_M, -x[0] - P_MAX_M), h_weight=[VIOLATION_WEIGHT * DT_S] * 2,
-        N=N, gamma=1.0,
+        N=N, gamma=gamma,
     )
     return MPC(ocp, {n: values[n] for n in learn}, solver=solver, **options)
+
+
+# the RL scripts' defaults for this task (envs/__init__.py: TaskDefaults)
+RL_DEFAULTS = TaskDefaults(
+    learn=("q_diag", "r", "m", "l"),
+    positive=tuple(THETA_INITIAL),  # weights, pole mass and length
+    theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
+    total_timesteps=3000,  # 30 episodes
+    # 1 s of prediction swings up as well as 2 s (returns -19.3 and -19.6 on seed 1) at 60 % of the time
+    horizon=20,
+    q_learning=QLearningDefaults(horizon=20, learning_rate=1e-5, learn=("m", "l")),
+)

@@ -44,6 +44,8 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from envs import QLearningDefaults, TaskDefaults
+
 # --------------------------------------------------------------------------------------
 # Constants (SI units)
 # --------------------------------------------------------------------------------------
@@ -567,3 +569,15 @@ def make_mpc(
 def make_timing_study_mpc(n_mass: int, N: int = 40, **kwargs: Any):
     """The paper's sensitivity-timing setup: dense learnable Q (nx, nx) and R (3, 3)."""
     return make_mpc(N=N, n_mass=n_mass, dense_cost=True, learn=("Q", "R"), **kwargs)
+
+
+# the RL scripts' defaults for this task (envs/__init__.py: TaskDefaults)
+RL_DEFAULTS = TaskDefaults(
+    learn=("k", "d"),  # the springs and dampers
+    positive=("q_diag", "r_diag", "k", "l", "d", "m"),
+    theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
+    total_timesteps=6000,  # the MPC actor needs about 4500 steps after actor_starts
+    horizon=10,
+    episode_length_option="max_episode_steps",
+    q_learning=QLearningDefaults(horizon=20, learning_rate=0.1, learn=("Q", "R", "k", "l", "d")),
+)

@@ -38,6 +38,8 @@ import casadi as ca
 import gymnasium
 import numpy as np
 
+from envs import QLearningDefaults, TaskDefaults
+
 DT_H = 0.25  # step [h]
 N_SUBSTEPS = 4  # RK4 substeps per step (true system and MPC)
 N_DAYS = 3  # episode length [days]
@@ -117,16 +119,17 @@ class HvacEnv(gymnasium.Env):
         n_days: episode length in days (N_DAYS).
         forecast_horizon: stages of forecast in the observation (the MPC's N must equal it).
         forecast_error: add lead-time-growing errors to the T_out and solar forecasts.
+        max_steps: episode length in steps instead of n_days days.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, n_days: int = N_DAYS, forecast_horizon: int = FORECAST_HORIZON,
-                 forecast_error: bool = True) -> None:
-        if n_days < 1 or forecast_horizon < 1:
-            raise ValueError("n_days and forecast_horizon must be positive")
+                 forecast_error: bool = True, max_steps: int | None = None) -> None:
+        if n_days < 1 or forecast_horizon < 1 or (max_steps is not None and max_steps < 1):
+            raise ValueError("n_days, forecast_horizon and max_steps must be positive")
         self.n_days, self.horizon, self.forecast_error = n_days, forecast_horizon, forecast_error
-        self.n_steps = n_days * STEPS_PER_DAY
+        self.n_steps = n_days * STEPS_PER_DAY if max_steps is None else int(max_steps)
         n_obs = NX + 1 + N_STAGE_VALUES * (forecast_horizon + 1)
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (n_obs,), dtype=np.float64)
         self.action_space = gymnasium.spaces.Box(0.0, P_MAX_KW, (NU,), dtype=np.float64)
@@ -168,12 +171,16 @@ class HvacEnv(gymnasium.Env):
 
 
 def mpc_inputs(obs: np.ndarray, horizon: int = FORECAST_HORIZON) -> tuple[np.ndarray, np.ndarray]:
-    """Observation -> (MPC state (NX,), stage parameters (horizon+1, N_STAGE_VALUES))."""
+    """Observation -> (MPC state (NX,), stage parameters (horizon+1, N_STAGE_VALUES)): the first
+    horizon + 1 stages of the observation's forecast (the MPC's N may be shorter than it)."""
     obs = np.asarray(obs, dtype=float)
-    expected = NX + 1 + N_STAGE_VALUES * (horizon + 1)
-    if obs.shape != (expected,):
-        raise ValueError(f"hvac observation has shape {obs.shape}, expected ({expected},) for horizon {horizon}")
-    return obs[:NX].copy(), obs[NX + 1:].reshape(horizon + 1, N_STAGE_VALUES)
+    n_stages, rest = divmod(obs.size - NX - 1, N_STAGE_VALUES)
+    if obs.ndim != 1 or rest != 0 or n_stages < 1:
+        raise ValueError(f"hvac observation has shape {obs.shape}, expected ({NX + 1} + {N_STAGE_VALUES}·(H + 1),)")
+    if horizon + 1 > n_stages:
+        raise ValueError(f"MPC horizon {horizon} is longer than the observation's forecast ({n_stages - 1} steps); "
+                         f"make the env with forecast_horizon ≥ {horizon}")
+    return obs[:NX].copy(), obs[NX + 1:].reshape(n_stages, N_STAGE_VALUES)[: horizon + 1].copy()
 
 
 THERMOSTAT_SETPOINT_C = COMFORT_DAY_C[0] + 0.5  # the baseline's constant T_in setpoint [°C]
@@ -197,7 +204,7 @@ U_REGULARIZATION = 1e-3  # €/kW² per step: keeps the QP strictly convex in u
 
 def make_mpc(N: int = FORECAST_HORIZON, solver: str = "sqp_hpipm",
              learn: Sequence[str] = ("R_im", "R_ie", "R_eo", "C_in", "C_m", "C_e", "backoff", "comfort_weight"),
-             theta0: dict | None = None, **options: Any):
+             gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """The economic MPC with the nominal (wrong) RC model and exact-forecast stage parameters.
 
         min Σ_k [price_k u_k DT_H + U_REGULARIZATION u_k² + comfort_weight DT_H σ_k]
@@ -229,9 +236,21 @@ def make_mpc(N: int = FORECAST_HORIZON, solver: str = "sqp_hpipm",
         terminal_cost=0.0,
         u_lb=[0.0], u_ub=[P_MAX_KW],
         h=ca.vertcat(w * (lb + par["backoff"] - x[0]), w * (x[0] - ub + par["backoff"])),
-        h_weight=[DT_H, DT_H], N=N, gamma=1.0,
+        h_weight=[DT_H, DT_H], N=N, gamma=gamma,
         p_stage={"t_out": t_out, "solar": solar, "price": price, "lb": lb, "ub": ub},
     )
     p_stage0 = {"t_out": [T_OUT_MEAN_C], "solar": [0.0], "price": [PRICE_BASE], "lb": [COMFORT_DAY_C[0]],
                 "ub": [COMFORT_DAY_C[1]]}
     return MPC(ocp, {n: values[n] for n in learn}, solver=solver, p_stage0=p_stage0, **options)
+
+
+# the RL scripts' defaults for this task (envs/__init__.py: TaskDefaults)
+RL_DEFAULTS = TaskDefaults(
+    learn=tuple(THETA_INITIAL),  # R, C, backoff, comfort_weight
+    positive=(*TRUE_RC, "comfort_weight"),
+    theta_lr=1e-3,  # relative steps of 0.1 % on R, C and the weight; 1e-3 K on the backoff
+    total_timesteps=3000,  # 10 episodes of N_DAYS days
+    horizon=FORECAST_HORIZON,
+    q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1e-4, learn=("backoff",),
+                                 episode_length=STEPS_PER_DAY),
+)

@@ -28,6 +28,8 @@ from typing import Any, Literal, Sequence
 import casadi as ca
 import gymnasium
 import numpy as np
+
+from envs import QLearningDefaults, TaskDefaults
 import scipy.linalg
 
 A_TRUE = np.array([[0.9, 0.35], [0.0, 1.1]])
@@ -148,3 +150,21 @@ def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("V0", "
         N=N, gamma=gamma,
     )
     return MPC(ocp, {n: values[n] for n in learn}, solver=solver, **options)
+
+
+# the RL scripts' defaults for this task (envs/__init__.py: TaskDefaults)
+RL_DEFAULTS = TaskDefaults(
+    learn=("V0", "b", "f", "A", "B"),
+    # θ is signed and unscaled on an open-loop unstable plant: small steps
+    theta_lr=1e-4,
+    total_timesteps=3000,
+    horizon=10,
+    q_learning=QLearningDefaults(
+        # the paper's case study (section 5.2) with its stated settings
+        horizon=40, learning_rate=1e-4, learn=("V0", "b", "f", "A", "B"), episode_length=N_STEPS,
+        # the cost of the authors' code that made the paper's figures (see the module docstring)
+        env_options={"violation_cost": "indicator", "cost_at_successor": True},
+        plot_lines={"b": float(np.mean([E_LOW, E_HIGH]))},  # b_0 should learn the mean disturbance
+        plot_bounds={f"x_{i}": (float(lo), float(hi)) for i, (lo, hi) in enumerate(zip(S_LB, S_UB))},
+    ),
+)

@@ -1,6 +1,6 @@
 """Bad arguments exit non-zero with one line naming the argument and its allowed range, before
 anything (run folder, solvers, writer) is created; choices are checked by tyro; a too short budget
-warns; --help shows the per-env defaults."""
+warns; --help names no task, and the defaults come from the task (envs.rl_defaults)."""
 
 import re
 import subprocess
@@ -29,7 +29,6 @@ TD3_DDPG_BAD = [
     (["--eval-frequency", "0"], "--eval-frequency must be ≥ 1"),
     (["--eval-episodes", "0"], "--eval-episodes must be ≥ 1"),
     (["--learning-starts", "-1"], "--learning-starts must be ≥ 0"),
-    (["--n-mass", "2"], "--n-mass must be ≥ 3"),
     (["--exploration-noise", "-0.1"], "--exploration-noise must be ≥ 0"),
     (["--theta-bounds", "l=0.06,0.02"], "--theta-bounds 'l=0.06,0.02' must read name=lo,hi with lo ≤ hi"),
 ]
@@ -50,7 +49,14 @@ NAMES_BAD = [  # names that only the MPC knows: checked when it is built, still 
 TD3_DDPG_BAD += NAMES_BAD + [
     (["--env", "linear_system", "--theta-bounds", "nonsense=0,1"], "--theta-bounds 'nonsense=0,1': no θ entry or group"),
 ]
-Q_LEARNING_BAD += NAMES_BAD
+# task options: checked against the task's env and make_mpc before anything is created
+OPTIONS_BAD = [
+    (["--env", "chain_mass", "--env-kwargs", "n_mass=2"], "error: --env-kwargs: n_mass must be an integer >= 3, got 2"),
+    (["--env", "chain_mass", "--env-kwargs", "masses=4"], "--env-kwargs 'masses=4': chain_mass has no option 'masses'"),
+    (["--env-kwargs", "n_mass"], "--env-kwargs 'n_mass' must read key=value"),
+]
+TD3_DDPG_BAD += OPTIONS_BAD
+Q_LEARNING_BAD += NAMES_BAD + OPTIONS_BAD
 CASES = ([(mpc_td3, argv, msg) for argv, msg in TD3_DDPG_BAD + [(["--target-policy-noise", "-1"], "--target-policy-noise")]]
          + [(mpc_ddpg, argv, msg) for argv, msg in TD3_DDPG_BAD]
          + [(mpc_q_learning, argv, msg) for argv, msg in Q_LEARNING_BAD])
@@ -115,13 +121,29 @@ def help_text(script) -> str:
     return excinfo
 
 
-@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=lambda s: s.SCRIPT)
-def test_help_shows_the_per_env_defaults(script, capsys):
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg, mpc_q_learning], ids=lambda s: s.SCRIPT)
+def test_help_offers_every_task_and_the_code_names_none(script, capsys):
+    import envs
+
     help_text(script)
     out = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
-    budgets = ", ".join(f"{n} on {env}" for env, n in script.TOTAL_TIMESTEPS.items())
-    assert f"(None: the env's budget, {budgets})" in out, out
-    lrs = re.search(r"\(None: the env's, (\S+) on chain_mass, (\S+) on linear_system\)", out)
-    assert lrs and tuple(map(float, lrs.groups())) == (script.THETA_LR["chain_mass"], script.THETA_LR["linear_system"])
-    learn = re.search(r"\(None: chain_mass (.*?), the springs and dampers; linear_system (.*?)\)", out)
-    assert learn and learn.groups() == tuple(" ".join(script.DEFAULT_LEARN[env]) for env in ("chain_mass", "linear_system"))
+    assert "{" + ",".join(envs.TASKS) + "}" in out, out  # --env's choices: every registered task
+    code = re.sub(r'""".*?"""', "", Path(script.__file__).read_text(), flags=re.S)  # docstrings out
+    lines = [line.split("#")[0] for line in code.splitlines()]  # comments out
+    in_code = [line.strip() for line in lines if re.search("|".join(envs.TASKS), line)]
+    # no task name in the code but --env's default: no per-task constant or branch
+    assert len(in_code) == 1 and re.fullmatch(r'env: TaskName = "\w+"', in_code[0]), in_code
+
+
+@pytest.mark.parametrize("task", ["linear_system", "chain_mass", "hvac", "cartpole"])
+def test_td3_ddpg_defaults_are_the_tasks(task):
+    import envs
+
+    defaults = envs.rl_defaults(task)
+    for script in (mpc_td3, mpc_ddpg):
+        args = script.with_task_defaults(script.Args(env=task))
+        assert (args.horizon, args.learn, args.theta_lr, args.total_timesteps, args.solver, args.theta_bounds) == \
+            (defaults.horizon, defaults.learn, defaults.theta_lr, defaults.total_timesteps, defaults.solver,
+             defaults.theta_bounds)
+        given = script.with_task_defaults(script.Args(env=task, horizon=3, learn=("x",), theta_lr=0.5))
+        assert (given.horizon, given.learn, given.theta_lr) == (3, ("x",), 0.5)  # given options are kept

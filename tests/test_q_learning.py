@@ -134,7 +134,7 @@ def collect_transitions(mpc, n_steps, seed=0):
     """Transitions of the greedy MPC policy on the true system, θ fixed."""
     env = envs.make_env("linear_system")
     obs, _ = env.reset(seed=seed)
-    timer = ql.Timer()
+    timer = ql.Timer(task="linear_system")
     sol_v = mpc.solve(obs)
     batch = []
     for _ in range(n_steps):
@@ -199,17 +199,21 @@ def test_update_direction_is_clipped_to_max_grad_norm():
 
 def test_defaults_are_the_papers_settings():
     defaults = ql.Args()
-    assert (defaults.env, defaults.total_episodes, defaults.episode_length, defaults.gamma) == ("linear_system", 30, 100, 0.9)
-    assert ql.ENV_DEFAULTS["linear_system"]["horizon"] == 40 and defaults.horizon is None
-    assert ql.ENV_DEFAULTS["linear_system"]["learning_rate"] == 1e-4 and defaults.learning_rate is None
+    task = envs.rl_defaults("linear_system").q_learning
+    assert (defaults.env, defaults.total_episodes, defaults.gamma) == ("linear_system", 30, 0.9)
+    assert (task.horizon, task.learning_rate, task.episode_length) == (40, 1e-4, 100)
+    assert defaults.horizon is None and defaults.learning_rate is None and defaults.episode_length is None
     assert defaults.exploration_noise == 0.0 and not defaults.anneal_lr and defaults.max_grad_norm == 0.0
     assert defaults.update == "episode" and defaults.buffer_size == 0  # one mean TD update per episode
-    assert defaults.violation_cost == "indicator"  # the authors' code (see envs/linear_system.py)
+    # the authors' code's cost (see envs/linear_system.py), unless --env-kwargs says otherwise
+    assert task.env_options == {"violation_cost": "indicator", "cost_at_successor": True} and defaults.env_kwargs == ()
     # the annealed, clipped variant with exploration stays reachable by flags
-    args = tyro.cli(ql.Args, args=["--violation-cost", "penalty", "--learning-rate", "2e-2", "--anneal-lr",
-                                   "--max-grad-norm", "1", "--exploration-noise", "0.3"])
-    assert (args.violation_cost, args.learning_rate, args.anneal_lr, args.max_grad_norm, args.exploration_noise) == \
-        ("penalty", 2e-2, True, 1.0, 0.3)
+    args = tyro.cli(ql.Args, args=["--env-kwargs", "violation_cost=penalty", "cost_at_successor=False", "--learning-rate",
+                                   "2e-2", "--anneal-lr", "--max-grad-norm", "1", "--exploration-noise", "0.3"])
+    assert (args.env_kwargs, args.learning_rate, args.anneal_lr, args.max_grad_norm, args.exploration_noise) == \
+        (("violation_cost=penalty", "cost_at_successor=False"), 2e-2, True, 1.0, 0.3)
+    env_kwargs, _ = envs.parse_options("linear_system", args.env_kwargs)
+    assert env_kwargs == {"violation_cost": "penalty", "cost_at_successor": False}
     assert args.exploration_noise_final == 0.0 and args.exploration_fraction * args.total_episodes == 20
 
 

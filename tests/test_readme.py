@@ -29,18 +29,19 @@ def test_readme_python_block_runs_from_the_repository_root(index):
 
 def test_readme_quotes_the_scripts_defaults():
     text = " ".join(README.split())
-    m = re.search(r"Defaults, the same in both scripts: batch (\d+), MPC horizon (\d+), (\d+) steps on chain_mass "
-                  r"\(solver (\w+)\) and (\d+) on linear_system \((\w+)\)", text)
-    assert m, "the README's TD3/DDPG defaults sentence"
-    batch, horizon, steps_chain, solver_chain, steps_linear, solver_linear = m.groups()
-    for script in (mpc_td3, mpc_ddpg):
-        args = script.Args()
-        assert (args.batch_size, args.horizon) == (int(batch), int(horizon))
-        assert script.TOTAL_TIMESTEPS == {"chain_mass": int(steps_chain), "linear_system": int(steps_linear)}
     import envs
 
-    assert envs.make_mpc("chain_mass", N=2).solver == solver_chain
-    assert envs.make_mpc("linear_system", N=2).solver.lower() == solver_linear.lower()
+    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\w ]+) \| ([\de.-]+) \| ([\w –]+) \|$", README, re.M)
+    assert sorted(row[0] for row in rows) == sorted(envs.TASKS), "the README's table of the tasks' RL defaults"
+    for task, horizon, solver, steps, learn, theta_lr, positive in rows:
+        defaults = envs.rl_defaults(task)
+        assert (defaults.horizon, defaults.total_timesteps, defaults.theta_lr) == (int(horizon), int(steps), float(theta_lr))
+        assert defaults.learn == tuple(learn.split())
+        mpc = envs.make_mpc(task, N=2)
+        assert mpc.solver.lower() == (defaults.solver or solver).lower() == solver.lower()
+        assert sorted(defaults.positive or ("–",)) == sorted(positive.split()), task
+    for script in (mpc_td3, mpc_ddpg):
+        assert script.Args().batch_size == 32 and script.Args().gamma == 0.9
     m = re.search(r"`learning_starts` = (\d+) on.*?`policy_frequency` = (\d+).*?`actor_starts` = (\d+)", text)
     for script in (mpc_td3, mpc_ddpg):
         args = script.Args()
@@ -50,6 +51,7 @@ def test_readme_quotes_the_scripts_defaults():
         assert f"every {args.eval_frequency} steps (`--eval-frequency`)" in text
     m = re.search(r"The defaults are the paper's stated settings: N = (\d+), γ = ([\d.]+), α = ([\de.-]+)", text)
     args = mpc_q_learning.Args()
-    assert mpc_q_learning.ENV_DEFAULTS["linear_system"]["horizon"] == int(m.group(1))
-    assert args.gamma == float(m.group(2)) and mpc_q_learning.ENV_DEFAULTS["linear_system"]["learning_rate"] == float(m.group(3))
-    assert f"{args.total_episodes} episodes × {args.episode_length} steps" in text
+    q = envs.rl_defaults("linear_system").q_learning
+    assert q.horizon == int(m.group(1))
+    assert args.gamma == float(m.group(2)) and q.learning_rate == float(m.group(3))
+    assert f"{args.total_episodes} episodes × {q.episode_length} steps" in text
