@@ -99,8 +99,8 @@ class Args:
     """the learning rate of the MPC actor's raw θ"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
-    gamma: float = 0.9
-    """the discount factor gamma"""
+    gamma: float | None = None
+    """the discount factor gamma (per env step)"""
     tau: float = 0.005
     """target smoothing coefficient"""
     batch_size: int = 32
@@ -141,7 +141,7 @@ def with_task_defaults(args: Args) -> Args:
     """args with each option left at None set to the task's default (envs.rl_defaults)."""
     task = envs.rl_defaults(args.env)
     defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
-                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr}
+                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma}
     return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
 
 
@@ -548,7 +548,7 @@ def validate(args: Args):
         ("--learning-rate", args.learning_rate > 0, "> 0"),
         ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
         ("--buffer-size", args.buffer_size >= 1, "≥ 1"),
-        ("--gamma", 0 <= args.gamma <= 1, "in [0, 1]"),
+        ("--gamma", args.gamma is None or 0 <= args.gamma <= 1, "in [0, 1]"),
         ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
         ("--batch-size", args.batch_size >= 1, "≥ 1"),
         ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),

@@ -62,6 +62,9 @@ class TaskDefaults:
     theta_lr: float  # learning rate of the MPC actor's raw θ (--theta-lr)
     total_timesteps: int  # TD3/DDPG budget [env steps] (--total-timesteps)
     horizon: int  # MPC horizon N of TD3/DDPG (--horizon)
+    # discount per env step of the TD3/DDPG critic targets: the critic sees about 1/(1 − γ) steps
+    # ahead, which must cover the time the task's consequences take to show (--gamma)
+    gamma: float = 0.9
     positive: tuple[str, ...] = ()  # θ groups kept positive, θ = exp(raw) or raw² (the rest: θ = raw)
     theta_bounds: tuple[str, ...] = ()  # box bounds 'name=lo,hi' on θ (--theta-bounds)
     solver: str | None = None  # NLP solver (None: make_mpc's default)

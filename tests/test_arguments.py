@@ -142,8 +142,8 @@ def test_td3_ddpg_defaults_are_the_tasks(task):
     defaults = envs.rl_defaults(task)
     for script in (mpc_td3, mpc_ddpg):
         args = script.with_task_defaults(script.Args(env=task))
-        assert (args.horizon, args.learn, args.theta_lr, args.total_timesteps, args.solver, args.theta_bounds) == \
-            (defaults.horizon, defaults.learn, defaults.theta_lr, defaults.total_timesteps, defaults.solver,
-             defaults.theta_bounds)
+        assert (args.horizon, args.learn, args.theta_lr, args.total_timesteps, args.solver, args.theta_bounds,
+                args.gamma) == (defaults.horizon, defaults.learn, defaults.theta_lr, defaults.total_timesteps,
+                                defaults.solver, defaults.theta_bounds, defaults.gamma)
         given = script.with_task_defaults(script.Args(env=task, horizon=3, learn=("x",), theta_lr=0.5))
         assert (given.horizon, given.learn, given.theta_lr) == (3, ("x",), 0.5)  # given options are kept

@@ -55,8 +55,11 @@ def test_env_is_a_valid_seeded_gymnasium_env():
     x, stages = hvac.mpc_inputs(first, HORIZON)
     assert x.shape == (hvac.NX,) and stages.shape == (HORIZON + 1, hvac.N_STAGE_VALUES)
     assert np.all(stages[:, 2] > 0)  # prices
-    with pytest.raises(ValueError, match="hvac observation has shape"):
+    with pytest.raises(ValueError, match="MPC horizon 17 is longer than the observation's forecast"):
         hvac.mpc_inputs(first, HORIZON + 1)
+    with pytest.raises(ValueError, match="hvac observation has shape"):
+        hvac.mpc_inputs(first[:-2], HORIZON)
+    np.testing.assert_array_equal(hvac.mpc_inputs(first, 5)[1], stages[:6])  # a shorter MPC horizon
 
 
 def test_rc_model_reaches_the_analytic_steady_state():

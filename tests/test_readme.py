@@ -31,17 +31,19 @@ def test_readme_quotes_the_scripts_defaults():
     text = " ".join(README.split())
     import envs
 
-    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\w ]+) \| ([\de.-]+) \| ([\w –]+) \|$", README, re.M)
+    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\d.]+) \| ([\w ]+) \| ([\de.-]+) \| ([\w –]+) \|$",
+                      README, re.M)
     assert sorted(row[0] for row in rows) == sorted(envs.TASKS), "the README's table of the tasks' RL defaults"
-    for task, horizon, solver, steps, learn, theta_lr, positive in rows:
+    for task, horizon, solver, steps, gamma, learn, theta_lr, positive in rows:
         defaults = envs.rl_defaults(task)
-        assert (defaults.horizon, defaults.total_timesteps, defaults.theta_lr) == (int(horizon), int(steps), float(theta_lr))
+        assert (defaults.horizon, defaults.total_timesteps, defaults.gamma, defaults.theta_lr) == \
+            (int(horizon), int(steps), float(gamma), float(theta_lr))
         assert defaults.learn == tuple(learn.split())
         mpc = envs.make_mpc(task, N=2)
         assert mpc.solver.lower() == (defaults.solver or solver).lower() == solver.lower()
         assert sorted(defaults.positive or ("–",)) == sorted(positive.split()), task
     for script in (mpc_td3, mpc_ddpg):
-        assert script.Args().batch_size == 32 and script.Args().gamma == 0.9
+        assert script.Args().batch_size == 32 and "(batch 32, τ, noise, ...)" in text
     m = re.search(r"`learning_starts` = (\d+) on.*?`policy_frequency` = (\d+).*?`actor_starts` = (\d+)", text)
     for script in (mpc_td3, mpc_ddpg):
         args = script.Args()

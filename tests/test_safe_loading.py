@@ -64,7 +64,7 @@ def test_hostile_pickle_is_rejected_and_not_executed(name, writer, tmp_path, mon
 
 def mlp_model(script, path):
     """A model file as the script saves it (an MLP actor: nothing to solve)."""
-    args = script.Args(env="linear_system", actor="mlp")
+    args = script.with_task_defaults(script.Args(env="linear_system", actor="mlp"))
     env = script.make_env(args)
     actor, _ = script.build_actor(args, env)
     script.save_model(str(path), args, actor, qf1=script.QNetwork(env))

@@ -170,10 +170,10 @@ def test_mpc_td3_chain_mass_positive_theta(tmp_path, monkeypatch):
 
 
 def make_actor(transform="exp", **mpc_args):
-    args = mpc_td3.Args(env="linear_system", horizon=5, **mpc_args)
+    args = mpc_td3.with_task_defaults(mpc_td3.Args(env="linear_system", horizon=5, **mpc_args))
     env = mpc_td3.make_env(args)
     layer = MPCLayer(mpc_td3.make_mpc(args))
-    return mpc_td3.MPCActor(layer, transform, ()), mpc_td3.QNetwork(env)
+    return mpc_td3.MPCActor(layer, args.env, transform, ()), mpc_td3.QNetwork(env)
 
 
 def actor_loss_grad(actor, qf1, obs, warm_starts=None):
@@ -217,7 +217,7 @@ def test_real_solver_failures_give_a_finite_zero_gradient():
 
 def test_square_transform_and_bounds_keep_theta_valid():
     args = mpc_td3.Args(env="chain_mass", horizon=3, learn=("Q", "k"))
-    actor = mpc_td3.MPCActor(MPCLayer(mpc_td3.make_mpc(args)), "square", ("k=0.5,2.0", "q_diag_0=1,20"))
+    actor = mpc_td3.MPCActor(MPCLayer(mpc_td3.make_mpc(args)), args.env, "square", ("k=0.5,2.0", "q_diag_0=1,20"))
     torch.testing.assert_close(actor.theta(), torch.as_tensor(actor.layer.mpc.theta))
     with torch.no_grad():
         actor.theta_raw.sub_(10.0)  # a huge step: raw² would leave the bounds
@@ -227,7 +227,7 @@ def test_square_transform_and_bounds_keep_theta_valid():
     assert 1.0 - 1e-12 <= theta["q_diag_0"] <= 20.0 + 1e-12
     assert all(v >= 0.0 for v in theta.values())
     with pytest.raises(ValueError, match="no θ entry or group"):
-        mpc_td3.MPCActor(actor.layer, "exp", ("nonsense=0,1",))
+        mpc_td3.MPCActor(actor.layer, args.env, "exp", ("nonsense=0,1",))
 
 
 @pytest.mark.parametrize("script,sig", [(mpc_td3, "SIGTERM"), (mpc_ddpg, "SIGINT")], ids=["td3-SIGTERM", "ddpg-SIGINT"])
