@@ -36,6 +36,7 @@ TASKS = {
     "chain_mass": ("envs.chain_mass", "ChainMassEnv"),
     "hvac": ("envs.hvac", "HvacEnv"),
     "cartpole": ("envs.cartpole", "CartpoleEnv"),
+    "cstr": ("envs.cstr", "CstrEnv"),
 }
 
 
