@@ -1,4 +1,4 @@
-"""cstr: setpoint tracking of an exothermic CSTR at its open-loop unstable operating point.
+"""cstr: an exothermic CSTR driven to a concentration setpoint that lies beyond its safety bound.
 
 The classic nonlinear-MPC benchmark: a continuous stirred-tank reactor with a first-order,
 irreversible, exothermic reaction A → B and a cooling jacket (Seborg, Edgar & Mellichamp,
@@ -11,25 +11,29 @@ minutes:
     dT/dt   = q/V (T_f − T) + (−ΔH)/(ρ C_p) k(T) C_A + UA/(V ρ C_p) (T_c − T),
     k(T)    = k0 exp(−(E/R) / T),
 
-integrated by RK4 with TRUE_SUBSTEPS substeps per DT_MIN step (the MPC: N_SUBSTEPS; the
-runaway to the upper steady state passes T ≈ 500 K, where k ≈ 1000 1/min needs the small ones). At T_c = 300 K the reactor has
-three steady states; the middle one, (C_A, T) = (0.5 mol/L, 350 K), is open-loop unstable
-(linearization eigenvalues −0.45 and +2.83 1/min) and is the setpoint (SETPOINT, U_REF_K).
+integrated by RK4 with TRUE_SUBSTEPS substeps per DT_MIN step (the MPC: N_SUBSTEPS; a thermal
+runaway passes T ≈ 500 K, where k ≈ 1000 1/min needs the small substeps). At T_c = 300 K the
+reactor has three steady states; the middle one, the classic operating point (0.5 mol/L,
+350 K), is open-loop unstable (linearization eigenvalues −0.45 and +2.83 1/min).
 
-The true system's feed temperature T_f = T_FEED_K + d_k carries a seeded AR(1) disturbance
-d_k (DISTURBANCE_AR, DISTURBANCE_STD_K), drawn at reset. Episodes start at a seeded random
-state (INITIAL_C_RANGE, INITIAL_T_RANGE) and last N_STEPS steps. Reward = −cost,
+The task asks for more conversion: the setpoint C_REF_MOL_PER_L = 0.4 mol/L, whose steady state
+(355.8 K) lies beyond the safety bound T ≤ T_MAX_K = 355 K, so the best policy rides the bound
+(C_A ≈ 0.413 mol/L there). The true system's feed temperature T_f = T_FEED_K + d_k carries a
+seeded AR(1) disturbance d_k (DISTURBANCE_AR, DISTURBANCE_STD_K), drawn at reset. Episodes
+start at a seeded random state (INITIAL_C_RANGE, INITIAL_T_RANGE) and last N_STEPS steps.
+Reward = −cost,
 
-    cost = (q_C (C_A − 0.5)² + q_T (T − 350)² + r (T_c − 300)² + VIOLATION_WEIGHT σ) · DT_MIN,
+    cost = (Q_WEIGHT (C_A − C_REF)² + R_WEIGHT (T_c − U_REF_K)² + VIOLATION_WEIGHT σ) · DT_MIN,
 
-with σ = max(0, T − T_MAX_K) the violation of the safety bound on the temperature after the
-step (info["constraint_violation"], K).
+with σ = max(0, T − T_MAX_K) [K] the violation of the bound by the state after the step
+(info["constraint_violation"]; info["stage_cost"] = −reward, which mpc_q_learning.py reads).
 
 The MPC (`make_mpc`) has the reactor's structure with a wrong activation temperature E/R and
-heat of reaction (NOMINAL_KINETICS) and no disturbance (T_f = T_FEED_K), the same quadratic
-cost with learnable weights, a terminal cost terminal_scale · (stage cost at T_c = U_REF_K),
-and the temperature bound relaxed (T ≤ T_MAX_K + σ, penalty VIOLATION_WEIGHT · σ · DT_MIN).
-θ: "q_diag", "r", "terminal_scale" (cost) and "E_R", "heat_of_reaction" (model).
+heat of reaction (NOMINAL_KINETICS: it underestimates the heat released) and no disturbance
+(T_f = T_FEED_K), the same cost with learnable weights, a terminal cost terminal_scale ·
+q (C_A,N − C_REF)², and the bound relaxed at every stage including the terminal one
+(T ≤ T_MAX_K − backoff + σ, penalty VIOLATION_WEIGHT · σ · DT_MIN). θ: "q", "r",
+"terminal_scale" (cost), "E_R", "heat_of_reaction" (model, −ΔH > 0) and "backoff" [K].
 `constant_coolant_action` is the trivial baseline (T_c = U_REF_K, open loop).
 """
 
@@ -164,10 +168,12 @@ def make_mpc(N: int = 20, solver: str = "fatrop",
              gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """Tracking MPC with the nominal kinetics and no disturbance, multiple shooting with RK4.
 
-        min Σ_k [q_C (C_A,k − 0.5)² + q_T (T_k − 350)² + r (T_c,k − 300)² + VIOLATION_WEIGHT σ_k] DT_MIN
-            + terminal_scale · [q_C (C_A,N − 0.5)² + q_T (T_N − 350)²] DT_MIN
+        min Σ_{k<N} [q (C_A,k − C_REF)² + r (T_c,k − U_REF_K)² + VIOLATION_WEIGHT σ_k] DT_MIN
+            + [terminal_scale · q (C_A,N − C_REF)² + VIOLATION_WEIGHT σ_N] DT_MIN
         s.t. x_{k+1} = RK4(x_k, u_k; T_FEED_K, E/R, −ΔH),  T_C_MIN_K ≤ T_c,k ≤ T_C_MAX_K,
-             T_k − T_MAX_K ≤ σ_k,  σ_k ≥ 0
+             T_k − T_MAX_K + backoff ≤ σ_k,  σ_k ≥ 0   (k = 1..N)
+
+    The terminal bound (h_terminal) rules out solver "sqp_hpipm"; fatrop is ~3x faster than IPOPT.
 
     Args:
         N: horizon [steps]; solver: NLP solver of mpc_core.MPC; learn: learnable θ groups (the
