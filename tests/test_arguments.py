@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import tyro
 
+import envs
 import mpc_ddpg
 import mpc_q_learning
 import mpc_td3
@@ -123,8 +124,6 @@ def help_text(script) -> str:
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg, mpc_q_learning], ids=lambda s: s.SCRIPT)
 def test_help_offers_every_task_and_the_code_names_none(script, capsys):
-    import envs
-
     help_text(script)
     out = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
     assert "{" + ",".join(envs.TASKS) + "}" in out, out  # --env's choices: every registered task
@@ -135,10 +134,8 @@ def test_help_offers_every_task_and_the_code_names_none(script, capsys):
     assert len(in_code) == 1 and re.fullmatch(r'env: TaskName = "\w+"', in_code[0]), in_code
 
 
-@pytest.mark.parametrize("task", ["linear_system", "chain_mass", "hvac", "cartpole"])
+@pytest.mark.parametrize("task", list(envs.TASKS))
 def test_td3_ddpg_defaults_are_the_tasks(task):
-    import envs
-
     defaults = envs.rl_defaults(task)
     for script in (mpc_td3, mpc_ddpg):
         args = script.with_task_defaults(script.Args(env=task))
