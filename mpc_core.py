@@ -1158,6 +1158,12 @@ class _Transcription:
         return self._stage_kkt[jit]
 
 
+def _mirror_upper(m: ca.SX) -> ca.SX:
+    """The symmetric matrix with m's upper triangle (m square). The lower-triangle entries of
+    m are never evaluated: a Function evaluates only the expressions its outputs use."""
+    return ca.triu(m) + ca.triu(m, False).T
+
+
 def _nonzeros(m: ca.SX) -> ca.SX:
     """The structural nonzeros of m (CCS order) as a dense column."""
     return ca.vertcat(*m.nonzeros()) if m.nnz() else ca.SX(0, 1)
@@ -1287,12 +1293,16 @@ class _StageKKT:
         """(backward step, terminal step, stage and terminal θ-adjoints) of the Riccati recursion.
 
         The backward step evaluates the masked stage blocks and eliminates the stage: inputs
-        (z_k, λ_k, θ, p, c_k, mask_z, mask_c, P_{k+1}), outputs (P_k, G_k⁻¹F_k, G_k⁻¹, F_k, [A_k B_k]).
-        Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers of h_k) and the
-        dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ], [D, E]]
-        (E: -1 on dropped rows), F_k = [H_ρx + BᵀP_{k+1}A; C] and P_k = H_xx + AᵀP_{k+1}A - F_kᵀG_k⁻¹F_k
-        (the Schur complement). ca.solve factorizes G_k symbolically (QR): a singular G_k
-        gives non-finite numbers, which the caller detects.
+        (z_k (nz,), λ_k (nx + nh,), θ, p, c_k, mask_z (nz,), mask_c (nx + nh,), P_{k+1} (nx, nx)),
+        outputs (P_k (nx, nx), G_k⁻¹F_k (n_ρ, nx), G_k⁻¹ (n_ρ, n_ρ), F_k (n_ρ, nx), [A_k B_k] (nx, nz)),
+        n_ρ = nu + 2·nh. Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers
+        of h_k) and the dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ],
+        [D, E]] (E: -1 on dropped rows), F_k = [H_ρx + BᵀP_{k+1}A; C] and P_k = H_xx + AᵀP_{k+1}A -
+        F_kᵀG_k⁻¹F_k (the Schur complement). ca.solve factorizes G_k symbolically (QR): a singular
+        G_k gives non-finite numbers, which the caller detects.
+
+        The symmetric products (H + [A B]ᵀP[A B] and P_k) are evaluated on their upper triangle
+        only and mirrored (`_mirror_upper`): this is most of the step's arithmetic.
         """
         s = self._sym
         nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
@@ -1301,25 +1311,22 @@ class _StageKKT:
         Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
         Jm = ca.densify(s["J"]) * (mc @ mz.T)
         AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
-        Hh = Hm + AB.T @ P_next @ AB
+        Hh = _mirror_upper(Hm + AB.T @ (P_next @ AB))
         G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
         F = ca.vertcat(Hh[nx:, :nx], C)
         GF, Ginv = ca.solve(G, F), ca.solve(G, ca.SX.eye(nr + nh))
-        P = Hh[:nx, :nx] - F.T @ GF
-        backward = ca.Function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
-                               [0.5 * (P + P.T), GF, Ginv, F, AB])
+        P = _mirror_upper(Hh[:nx, :nx] - F.T @ GF)
+        backward = _stage_function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
+                                   [P, GF, Ginv, F, AB], self._jit)
         mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
         HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
         JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
         GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
         FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
         GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
-        PN = HNm[:nx, :nx] - FN.T @ GFN
-        terminal = ca.Function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
-                               [0.5 * (PN + PN.T), GFN])
-        if self._jit:
-            backward, terminal = (_stage_function(f.name(), f.sx_in(), f.call(f.sx_in()), True)
-                                  for f in (backward, terminal))
+        PN = _mirror_upper(HNm[:nx, :nx] - FN.T @ GFN)
+        terminal = _stage_function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
+                                   [PN, GFN], self._jit)
         return backward, terminal, self.stage_adj, self.terminal_adj
 
     def compiled_sensitivity(self, m: int) -> ca.Function:
