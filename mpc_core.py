@@ -1302,14 +1302,17 @@ class _StageKKT:
         G_k gives non-finite numbers, which the caller detects.
 
         The symmetric products (H + [A B]ᵀP[A B] and P_k) are evaluated on their upper triangle
-        only and mirrored (`_mirror_upper`): this is most of the step's arithmetic.
+        only and mirrored (`_mirror_upper`): this is most of the step's arithmetic. The mask
+        entries of x_k and of the gap rows are always 1 (states have no bounds, gaps are
+        equalities) and are not used: only the masks of (u_k, σ_k) and of the h_k rows enter.
         """
         s = self._sym
         nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
         mz, mc = ca.SX.sym("mask_z", nz), ca.SX.sym("mask_c", nx + nh)
         P_next = ca.SX.sym("P_next", nx, nx)
-        Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
-        Jm = ca.densify(s["J"]) * (mc @ mz.T)
+        mz_used, mc_used = ca.vertcat(ca.DM.ones(nx), mz[nx:, :]), ca.vertcat(ca.DM.ones(nx), mc[nx:, :])
+        Hm = ca.densify(s["H"]) * (mz_used @ mz_used.T) + ca.diag(1 - mz_used)
+        Jm = ca.densify(s["J"]) * (mc_used @ mz_used.T)
         AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
         Hh = _mirror_upper(Hm + AB.T @ (P_next @ AB))
         G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
@@ -1319,8 +1322,9 @@ class _StageKKT:
         backward = _stage_function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
                                    [P, GF, Ginv, F, AB], self._jit)
         mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
-        HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
-        JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
+        mzN_used = ca.vertcat(ca.DM.ones(nx), mzN[nx:, :])
+        HNm = ca.densify(s["HN"]) * (mzN_used @ mzN_used.T) + ca.diag(1 - mzN_used)
+        JNm = ca.densify(s["JN"]) * (mcN @ mzN_used.T)
         GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
         FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
         GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
