@@ -900,7 +900,7 @@ class MPC:
         result = None
         if kkt.matrix is None:  # Riccati, unless an earlier call found a singular stage block
             fn = stages.compiled_sensitivity(m)
-            g_theta, g_s = (np.asarray(o) for o in fn(kkt.w, kkt.lam_g, sol.P, kkt.mask, V))
+            g_theta, g_s = (np.asarray(o) for o in fn(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], V))
             if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
                 result = g_theta, g_s
         if result is None:  # a singular stage block: the sparse LU of the full matrix
@@ -1224,6 +1224,10 @@ class _StageKKT:
         self.con_idx = np.concatenate([prob.idx_gap, prob.idx_h], axis=1).T  # (nx + nh, N)
         self.varN_idx = np.concatenate([prob.idx_x[N], prob.idx_sigN])
         self.conN_idx = np.asarray(prob.idx_hN)
+        # Unknowns [w, λ] whose mask can be 0 (u_k, σ_k; h_k rows; σ_N; h_N rows), the input
+        # layout of compiled_sensitivity: states have no bounds and gaps are equalities.
+        self.maskable = np.concatenate([self.var_idx[nx:].ravel(order="F"), nw + self.con_idx[nx:].ravel(order="F"),
+                                        self.varN_idx[nx:], nw + self.conN_idx])
 
         rows, cols, src = [], [], []  # entries of K: row, column, position in the value vector
         offset = 0
@@ -1293,7 +1297,7 @@ class _StageKKT:
         """(backward step, terminal step, stage and terminal θ-adjoints) of the Riccati recursion.
 
         The backward step evaluates the masked stage blocks and eliminates the stage: inputs
-        (z_k (nz,), λ_k (nx + nh,), θ, p, c_k, mask_z (nz,), mask_c (nx + nh,), P_{k+1} (nx, nx)),
+        (z_k (nz,), λ_k (nx + nh,), θ, p, c_k, mask_ρ (nz - nx,), mask_h (nh,), P_{k+1} (nx, nx)),
         outputs (P_k (nx, nx), G_k⁻¹F_k (n_ρ, nx), G_k⁻¹ (n_ρ, n_ρ), F_k (n_ρ, nx), [A_k B_k] (nx, nz)),
         n_ρ = nu + 2·nh. Eliminating the stage "controls" ρ_k = (u_k, σ_k, μ_k) (μ_k: multipliers
         of h_k) and the dynamics backwards gives λ_k = -P_k x_k, with G_k = [[H_ρρ + BᵀP_{k+1}B, Dᵀ],
@@ -1302,41 +1306,45 @@ class _StageKKT:
         G_k gives non-finite numbers, which the caller detects.
 
         The symmetric products (H + [A B]ᵀP[A B] and P_k) are evaluated on their upper triangle
-        only and mirrored (`_mirror_upper`): this is most of the step's arithmetic. The mask
-        entries of x_k and of the gap rows are always 1 (states have no bounds, gaps are
-        equalities) and are not used: only the masks of (u_k, σ_k) and of the h_k rows enter.
+        only and mirrored (`_mirror_upper`): this is most of the step's arithmetic. The masks
+        (1 kept, 0 masked, see `matrix`) are those of (u_k, σ_k) and of the h_k rows: the mask of
+        x_k and of the gap rows is always 1 (states have no bounds, gaps are equalities). The
+        terminal step takes (z_N, λ_N, θ, p, c_N, mask_σN (nhf,), mask_hN (nhf,)) -> (P_N, G_N⁻¹F_N).
         """
         s = self._sym
         nx, nr, nh, nz = self.idx_x.shape[1], self.nr, self.nh, self.nz
-        mz, mc = ca.SX.sym("mask_z", nz), ca.SX.sym("mask_c", nx + nh)
+        mask_rho, mask_h = ca.SX.sym("mask_rho", nz - nx), ca.SX.sym("mask_h", nh)
         P_next = ca.SX.sym("P_next", nx, nx)
-        mz_used, mc_used = ca.vertcat(ca.DM.ones(nx), mz[nx:, :]), ca.vertcat(ca.DM.ones(nx), mc[nx:, :])
-        Hm = ca.densify(s["H"]) * (mz_used @ mz_used.T) + ca.diag(1 - mz_used)
-        Jm = ca.densify(s["J"]) * (mc_used @ mz_used.T)
+        mz, mc = ca.vertcat(ca.DM.ones(nx), mask_rho), ca.vertcat(ca.DM.ones(nx), mask_h)
+        Hm = ca.densify(s["H"]) * (mz @ mz.T) + ca.diag(1 - mz)
+        Jm = ca.densify(s["J"]) * (mc @ mz.T)
         AB, C, D = -Jm[:nx, :], Jm[nx:, :nx], Jm[nx:, nx:]
         Hh = _mirror_upper(Hm + AB.T @ (P_next @ AB))
-        G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mc[nx:] - 1)]])
+        G = ca.blockcat([[Hh[nx:, nx:], D.T], [D, ca.diag(mask_h - 1)]])
         F = ca.vertcat(Hh[nx:, :nx], C)
         GF, Ginv = ca.solve(G, F), ca.solve(G, ca.SX.eye(nr + nh))
         P = _mirror_upper(Hh[:nx, :nx] - F.T @ GF)
-        backward = _stage_function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mz, mc, P_next],
-                                   [P, GF, Ginv, F, AB], self._jit)
-        mzN, mcN = ca.SX.sym("mask_zN", self.nzN), ca.SX.sym("mask_cN", self.nhf)
-        mzN_used = ca.vertcat(ca.DM.ones(nx), mzN[nx:, :])
-        HNm = ca.densify(s["HN"]) * (mzN_used @ mzN_used.T) + ca.diag(1 - mzN_used)
-        JNm = ca.densify(s["JN"]) * (mcN @ mzN_used.T)
+        backward = _stage_function("riccati_backward", [s["z"], s["lam"], s["th"], s["pp"], s["c"], mask_rho, mask_h,
+                                                        P_next], [P, GF, Ginv, F, AB], self._jit)
+        mask_sigN, mcN = ca.SX.sym("mask_sigma_N", self.nzN - nx), ca.SX.sym("mask_hN", self.nhf)
+        mzN = ca.vertcat(ca.DM.ones(nx), mask_sigN)
+        HNm = ca.densify(s["HN"]) * (mzN @ mzN.T) + ca.diag(1 - mzN)
+        JNm = ca.densify(s["JN"]) * (mcN @ mzN.T)
         GN = ca.blockcat([[HNm[nx:, nx:], JNm[:, nx:].T], [JNm[:, nx:], ca.diag(mcN - 1)]])
         FN = ca.vertcat(HNm[nx:, :nx], JNm[:, :nx])
         GFN = ca.solve(GN, FN) if GN.numel() else ca.SX(0, nx)
         PN = _mirror_upper(HNm[:nx, :nx] - FN.T @ GFN)
-        terminal = _stage_function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mzN, mcN],
+        terminal = _stage_function("riccati_terminal", [s["zN"], s["lamN"], s["th"], s["pp"], s["c"], mask_sigN, mcN],
                                    [PN, GFN], self._jit)
         return backward, terminal, self.stage_adj, self.terminal_adj
 
     def compiled_sensitivity(self, m: int) -> ca.Function:
-        """One Function for the policy VJPs of V-problems: (w, lam_g, P, mask, V (nu × m)) ->
-        ((Vᵀ∂u0/∂θ)ᵀ (n_theta × m), (Vᵀ∂u0/∂s)ᵀ (nx × m)), from the adjoint y = K⁻¹ E V by the
-        Riccati recursion, then -yᵀ∂F/∂θ (Jacobian-times-vector per stage) and yᵀ∂F/∂s."""
+        """One Function for the policy VJPs of V-problems: (w, lam_g, P, mask[maskable], V (nu × m))
+        -> ((Vᵀ∂u0/∂θ)ᵀ (n_theta × m), (Vᵀ∂u0/∂s)ᵀ (nx × m)), from the adjoint y = K⁻¹ E V by the
+        Riccati recursion, then -yᵀ∂F/∂θ (Jacobian-times-vector per stage) and yᵀ∂F/∂s.
+
+        `mask` (n,) is ActiveSet.mask; only its entries that can be 0 are passed (`self.maskable`:
+        u, σ and h rows), which also keeps the conversion of the inputs to CasADi short."""
         if m in self._pipelines:
             return self._pipelines[m]
         if "steps" not in self._pipelines:
@@ -1345,20 +1353,21 @@ class _StageKKT:
         nx, nr, nh, nz, N, nw = self.idx_x.shape[1], self.nr, self.nh, self.nz, self.var_idx.shape[1], self.nw
         n_rho, nu = nr + nh, self.idx_u0.size
         w, lam_g, P = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P)
-        mask, V = ca.MX.sym("mask", self.n), ca.MX.sym("V", nu, m)
+        mask, V = ca.MX.sym("mask", self.maskable.size), ca.MX.sym("V", nu, m)
         th, PL = self._split_P_symbolic(P)
-        var_f, con_f = self.var_idx.ravel(order="F").tolist(), (self.nw + self.con_idx).ravel(order="F").tolist()
-        Z = ca.reshape(w[var_f], nz, N)
+        Z = ca.reshape(w[self.var_idx.ravel(order="F").tolist()], nz, N)
         LAM = ca.reshape(lam_g[self.con_idx.ravel(order="F").tolist()], nx + nh, N)
-        MZ, MC = ca.reshape(mask[var_f], nz, N), ca.reshape(mask[con_f], nx + nh, N)
+        n_rho_masks, n_h_masks = (nz - nx) * N, nh * N  # layout of `mask`: see self.maskable
+        M_RHO = ca.reshape(mask[:n_rho_masks], nz - nx, N)
+        M_H = ca.reshape(mask[n_rho_masks:n_rho_masks + n_h_masks], nh, N)
+        mask_sigN, mask_hN = mask[n_rho_masks + n_h_masks:self.maskable.size - self.nhf], mask[self.maskable.size - self.nhf:]
         zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
-        mzN, mcN = mask[self.varN_idx.tolist()], mask[(self.nw + self.conN_idx).tolist()]
         disc = ca.DM(self.discount)
-        PN, GFN = terminal(zN, lamN, th, PL[:, N], self.discountN, mzN, mcN)
+        PN, GFN = terminal(zN, lamN, th, PL[:, N], self.discountN, mask_sigN, mask_hN)
         # Backward recursion, unrolled (CasADi's mapaccum costs tens of µs per step here).
         P_next, steps = PN, [None] * N
         for k in range(N - 1, -1, -1):
-            steps[k] = backward(Z[:, k], LAM[:, k], th, PL[:, k], disc[0, k], MZ[:, k], MC[:, k], P_next)
+            steps[k] = backward(Z[:, k], LAM[:, k], th, PL[:, k], disc[0, k], M_RHO[:, k], M_H[:, k], P_next)
             P_next = steps[k][0]
         x, P_k, GF_k, Ginv_k = ca.SX.sym("x", nx, m), ca.SX.sym("P", nx, nx), ca.SX.sym("GF", n_rho, nx), \
             ca.SX.sym("Ginv", n_rho, n_rho)
@@ -1370,7 +1379,7 @@ class _StageKKT:
         x_next = AB_k @ ca.vertcat(x, rho_prev[:nr, :])  # x_k from stage k-1
         step = _stage_function("riccati_forward", [x, rho_prev, AB_k, P_k, GF_k],
                                [x_next, -P_k @ x_next, -GF_k @ x_next], self._jit)
-        b0 = ca.vertcat(V * (mask[self.idx_u0.tolist()] @ ca.DM.ones(1, m)), ca.MX(n_rho - nu, m))
+        b0 = ca.vertcat(V * (M_RHO[:nu, 0] @ ca.DM.ones(1, m)), ca.MX(n_rho - nu, m))  # u_0 comes first in ρ_0
         rho0, lam0 = first(steps[0][3], steps[0][2], b0)  # x_0 = 0: the initial state is fixed
         X, LAMs, RHO = [ca.MX(nx, m)], [lam0], [rho0]
         for k in range(1, N):
