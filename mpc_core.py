@@ -31,6 +31,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 import warnings
 from typing import Any, Mapping, Sequence
@@ -900,7 +901,7 @@ class MPC:
         result = None
         if kkt.matrix is None:  # Riccati, unless an earlier call found a singular stage block
             fn = stages.compiled_sensitivity(m)
-            g_theta, g_s = (np.asarray(o) for o in fn(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], V))
+            g_theta, g_s = fn(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], V)
             if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
                 result = g_theta, g_s
         if result is None:  # a singular stage block: the sparse LU of the full matrix
@@ -1158,6 +1159,41 @@ class _Transcription:
         return self._stage_kkt[jit]
 
 
+class _BufferedFunction:
+    """A Function with dense inputs and outputs, evaluated on numpy arrays allocated once
+    (CasADi's Function.buffer): converting a few thousand input numbers to CasADi costs
+    about 0.1 µs each, as much as a short Function itself. Calls are serialized by a lock
+    (the buffers are shared).
+
+    f(*args) -> tuple of outputs, each a new (rows, columns) array; inputs of any layout with
+    the right number of entries (column-major, as CasADi).
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        if not all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) or \
+                not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
+            raise ValueError(f"{fn.name()}: _BufferedFunction needs dense inputs and outputs")
+        self.fn = fn
+        self._buffer, self._evaluate = fn.buffer()
+        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]  # column-major nonzeros
+        self._out = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._out_shapes = [fn.size_out(i) for i in range(fn.n_out())]
+        for i, a in enumerate(self._in):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(a))
+        self._lock = threading.Lock()
+
+    def __call__(self, *args: Any) -> tuple[np.ndarray, ...]:
+        with self._lock:
+            for buf, a in zip(self._in, args, strict=True):
+                buf[:] = np.asarray(a, float).ravel(order="F")
+            self._evaluate()
+            if self._buffer.ret() != 0:
+                raise RuntimeError(f"evaluating {self.fn.name()} failed (return code {self._buffer.ret()})")
+            return tuple(out.reshape(shape, order="F").copy() for out, shape in zip(self._out, self._out_shapes))
+
+
 def _mirror_upper(m: ca.SX) -> ca.SX:
     """The symmetric matrix with m's upper triangle (m square). The lower-triangle entries of
     m are never evaluated: a Function evaluates only the expressions its outputs use."""
@@ -1338,7 +1374,7 @@ class _StageKKT:
                                    [PN, GFN], self._jit)
         return backward, terminal, self.stage_adj, self.terminal_adj
 
-    def compiled_sensitivity(self, m: int) -> ca.Function:
+    def compiled_sensitivity(self, m: int) -> "_BufferedFunction":
         """One Function for the policy VJPs of V-problems: (w, lam_g, P, mask[maskable], V (nu × m))
         -> ((Vᵀ∂u0/∂θ)ᵀ (n_theta × m), (Vᵀ∂u0/∂s)ᵀ (nx × m)), from the adjoint y = K⁻¹ E V by the
         Riccati recursion, then -yᵀ∂F/∂θ (Jacobian-times-vector per stage) and yᵀ∂F/∂s.
@@ -1397,9 +1433,9 @@ class _StageKKT:
         gradN = ca.horzcat(*[adjointN(zN, lamN, th, PL[:, N], self.discountN, ca.vertcat(xN[:, j], rhoN[:self.nzN - nx, j]),
                                       rhoN[self.nzN - nx:, j]) for j in range(m)])
         # -yᵀ∂F/∂θ, and the multiplier of x_0 = s, which is yᵀ∂F/∂s (x_0 - s = 0 is the only row with s)
-        fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [-(grad + gradN), lam0])
-        self._pipelines[m] = fn
-        return fn
+        fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [ca.densify(-(grad + gradN)), ca.densify(lam0)])
+        self._pipelines[m] = _BufferedFunction(fn)
+        return self._pipelines[m]
 
     def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(θ, PL) from P: PL (n_p + n_p_stage, N + 1), column k = [p; p_stage_k] of stage k."""
