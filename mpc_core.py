@@ -1262,6 +1262,9 @@ class _StageKKT:
         self.conN_idx = np.asarray(prob.idx_hN)
         # Unknowns [w, λ] whose mask can be 0 (u_k, σ_k; h_k rows; σ_N; h_N rows), the input
         # layout of compiled_sensitivity: states have no bounds and gaps are equalities.
+        if not (np.all(np.isinf(prob.lbw[prob.idx_x])) and np.all(np.isinf(prob.ubw[prob.idx_x]))
+                and np.all(prob.is_equality[prob.idx_gap])):
+            raise AssertionError("the Riccati steps assume unbounded states and equality gaps")
         self.maskable = np.concatenate([self.var_idx[nx:].ravel(order="F"), nw + self.con_idx[nx:].ravel(order="F"),
                                         self.varN_idx[nx:], nw + self.conN_idx])
 
