@@ -1161,9 +1161,10 @@ class _Transcription:
 
 class _BufferedFunction:
     """A Function with dense inputs and outputs, evaluated on numpy arrays allocated once
-    (CasADi's Function.buffer): converting a few thousand input numbers to CasADi costs
-    about 0.1 µs each, as much as a short Function itself. Calls are serialized by a lock
-    (the buffers are shared).
+    (CasADi's Function.buffer). A plain call converts every input number to CasADi (~0.1 µs
+    each) and sets up the work vectors anew; for the policy-sensitivity pipeline of chain_mass
+    (n_mass=5, N=40) that was ~0.4 of its 1.2 ms. Calls are serialized by a lock (the buffers
+    are shared).
 
     f(*args) -> tuple of outputs, each a new (rows, columns) array; inputs of any layout with
     the right number of entries (column-major, as CasADi).
