@@ -21,7 +21,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import random
 import signal
 import sys
-import threading
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields, replace
@@ -36,7 +35,8 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
-from mpc_core import MPCLayer, Solution
+from checkpointing import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
+from mpc_core import MPCLayer
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
@@ -301,68 +301,6 @@ class ReplayBuffer:
         return (*tensors, [self.sols[i] for i in idx], [self.next_sols[i] for i in idx])
 
 
-SOLUTION_FIELDS = [f.name for f in fields(Solution) if f.name != "_kkt"]  # _kkt: a cache
-
-
-def pack_solutions(sols: list) -> dict:
-    """Solutions (or None) as tensors and plain values, each distinct object once: per field, the
-    arrays concatenated into one float64 tensor with their shapes and dtypes, or the plain values;
-    "index" gives each entry's object (-1: None). unpack_solutions rebuilds them."""
-    index, unique, seen = [], [], {}
-    for sol in sols:
-        if sol is not None and id(sol) not in seen:
-            seen[id(sol)] = len(unique)
-            unique.append(sol)
-        index.append(-1 if sol is None else seen[id(sol)])
-    packed = {"index": index, "n": len(unique)}
-    for name in SOLUTION_FIELDS:
-        values = [getattr(sol, name) for sol in unique]
-        arrays = [np.asarray(v, dtype=np.float64).ravel() for v in values if isinstance(v, np.ndarray)]
-        packed[name] = {
-            "flat": torch.as_tensor(np.concatenate(arrays)) if arrays else torch.zeros(0, dtype=torch.float64),
-            "shapes": [list(v.shape) if isinstance(v, np.ndarray) else None for v in values],
-            "dtypes": [v.dtype.str if isinstance(v, np.ndarray) else None for v in values],
-            "values": [None if isinstance(v, np.ndarray) else v.item() if isinstance(v, np.generic) else v for v in values],
-        }
-    return packed
-
-
-def unpack_solutions(packed: dict) -> list:
-    columns = {}
-    for name in SOLUTION_FIELDS:
-        field, flat, offset, column = packed[name], packed[name]["flat"].numpy(), 0, []
-        for shape, dtype, value in zip(field["shapes"], field["dtypes"], field["values"]):
-            if shape is None:
-                column.append(value)
-            else:
-                size = int(np.prod(shape))
-                column.append(flat[offset : offset + size].reshape(shape).astype(dtype))
-                offset += size
-        columns[name] = column
-    unique = [Solution(**{name: columns[name][i] for name in SOLUTION_FIELDS}) for i in range(packed["n"])]
-    return [None if i < 0 else unique[i] for i in packed["index"]]
-
-
-def rng_states(rng: np.random.Generator, env) -> dict:
-    """The states of the random number generators that the training draws from (plain values;
-    the env's own np_random is restored by replaying its episode, see replay_env)."""
-    version, mt, gauss = random.getstate()
-    name, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"random": [version, list(mt), gauss], "numpy": [name, keys.tolist(), pos, has_gauss, cached],
-            "torch": torch.get_rng_state(), "rng": rng.bit_generator.state,
-            "action_space": env.action_space.np_random.bit_generator.state}
-
-
-def set_rng_states(states: dict, rng: np.random.Generator, env):
-    version, mt, gauss = states["random"]
-    random.setstate((version, tuple(mt), gauss))
-    name, keys, pos, has_gauss, cached = states["numpy"]
-    np.random.set_state((name, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
-    torch.set_rng_state(states["torch"])
-    rng.bit_generator.state = states["rng"]
-    env.action_space.np_random.bit_generator.state = states["action_space"]
-
-
 def replay_env(env, args: Args, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
     """Brings a new training env to the checkpoint's state: the reset of the current episode (with
     the seed if it is the first, else from the env's np_random state saved before that reset) and
@@ -452,24 +390,6 @@ def save_model(path: str, args: Args, actor, step: int | None = None, resume: di
                 "actor": actor.state_dict(), **{name: critic.state_dict() for name, critic in critics.items()}, **extra},
                path + ".tmp")
     os.replace(path + ".tmp", path)  # a kill while writing leaves the previous file whole
-
-
-def stop_on_signals() -> threading.Event:
-    """SIGINT (Ctrl-C) and SIGTERM set the returned event instead of killing the run: the training
-    loop stops after the current step and the run writes its checkpoint and results so far."""
-    stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-        def handler(signum, frame):
-            stop.set()
-            for sig, old in previous.items():  # a second signal acts as usual
-                signal.signal(sig, old)
-
-        for sig in previous:
-            signal.signal(sig, handler)
-        stop.previous = previous
-    return stop
 
 
 def load_model(path: str, flag: str = "--eval-model") -> dict:

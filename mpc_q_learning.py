@@ -101,8 +101,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import envs
+from checkpointing import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 from mpc_core import MPC, Solution
-from mpc_td3 import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's

@@ -5,6 +5,7 @@ at tolerance 1e-6, warm-started by `mpc.shift`: prints the return, the steps wit
 within 0.2 rad of upright, the first such step, solve failures and the wall time.
 
     python benchmarks/cartpole_untrained.py --seeds 1 2 3 4 5
+    python benchmarks/cartpole_untrained.py --horizon 20      # the horizon of mpc_td3.py
 """
 
 import os
@@ -33,10 +34,12 @@ class Args:
     """env seeds (one episode each)"""
     solver: str = "ipopt"
     """MPC solver (mpc_core.SOLVERS)"""
+    horizon: int = 40
+    """MPC horizon N (make_mpc's default; mpc_td3.py uses RL_DEFAULTS.horizon = 20)"""
 
 
 def main(args: Args) -> list[dict]:
-    mpc = cartpole.make_mpc(solver=args.solver, tol=1e-6)
+    mpc = cartpole.make_mpc(N=args.horizon, solver=args.solver, tol=1e-6)
     rows = []
     print("| seed | return | upright steps | first upright step | failures | wall [s] |")
     print("|---|---|---|---|---|---|")
@@ -57,7 +60,7 @@ def main(args: Args) -> list[dict]:
         rows.append(row)
         print(f"| {seed} | {total:.2f} | {upright} | {first} | {failures} | {row['wall_s']:.1f} |")
     returns = [r["return"] for r in rows]
-    print(f"mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(rows)} seeds ({args.solver})")
+    print(f"mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(rows)} seeds ({args.solver}, N = {args.horizon}); wall time per episode {np.mean([r['wall_s'] for r in rows]):.2f} s")
     return rows
 
 

@@ -162,7 +162,8 @@ RL_DEFAULTS = TaskDefaults(
     positive=tuple(THETA_INITIAL),  # weights, pole mass and length
     theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
     total_timesteps=3000,  # 30 episodes
-    # 1 s of prediction swings up as well as 2 s (returns -19.3 and -19.6 on seed 1) at 60 % of the time
+    # 1 s of prediction swings up as well as 2 s at 60 % of the time (seeds 1-5: return −18.80 ± 0.31
+    # vs −18.99 ± 0.35, 0.72 vs 1.25 s per episode; benchmarks/cartpole_untrained.py --horizon 20 / 40)
     horizon=20,
     q_learning=QLearningDefaults(horizon=20, learning_rate=1e-5, learn=("m", "l")),
 )

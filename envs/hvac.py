@@ -251,10 +251,10 @@ RL_DEFAULTS = TaskDefaults(
     theta_lr=1e-3,  # relative steps of 0.1 % on R, C and the weight; 1e-3 K on the backoff
     total_timesteps=3000,  # 10 episodes of N_DAYS days
     horizon=FORECAST_HORIZON,
-    # a critic that sees ~100 steps (25 h, the daily price and weather cycle) ahead: with the
-    # scripts' former γ = 0.9 (2.5 h, shorter than the building's time constants) it valued the
-    # energy saved now over the comfort lost hours later, and TD3 drove the MPC from −12.6 to −33.8
-    # (backoff → −0.43 K, 88 K of violation per episode; seeds 1, 2, 3000 steps)
+    # a critic that sees ~100 steps (25 h, the daily price and weather cycle) ahead instead of
+    # 10 (2.5 h, shorter than the building's time constants). Measured, 3000 steps: it does not
+    # keep TD3 from degrading the MPC (−12.56 → −32.7 at γ = 0.99, −33.8 at γ = 0.9, seeds 1, 2);
+    # see the README's hvac section for the cause
     gamma=0.99,
     q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1e-4, learn=("backoff",),
                                  episode_length=STEPS_PER_DAY),

@@ -129,3 +129,33 @@ def test_q_learning_runs_on_every_task(task, tmp_path):
     assert not np.array_equal(first, np.array(out["training_rows"][1][1:-2]))  # episode 0's update moved θ
     header = open(os.path.join(out["run_dir"], "episodes", "episode_0.csv")).readline().strip().split(",")
     assert sum(column.startswith("x_") for column in header) == envs.make_mpc(task, N=2).nx  # the MPC's state
+
+
+def test_hvac_actor_gradient_matches_finite_differences():
+    """vᵀ∂π/∂θ through MPCActor (obs -> state and forecast -> MPC, θ = exp(raw)) on closed-loop
+    hvac states, some with the heat pump at a bound, against central differences in raw θ."""
+    env = envs.make_env("hvac")
+    obs, _ = env.reset(seed=10000)
+    actor = mpc_td3.MPCActor(MPCLayer(envs.make_mpc("hvac", tol=1e-10)), "hvac", "exp", ())
+    rng = np.random.default_rng(0)
+    states = []
+    for k in range(60):
+        with torch.no_grad():
+            action = actor(torch.as_tensor(obs[None])).double().numpy()[0]
+        if k % 6 == 0:
+            states.append(obs.copy())
+        obs, *_ = env.step(action + rng.normal(0.0, 0.3))
+    obs_batch, v = torch.as_tensor(np.array(states)), torch.as_tensor(rng.normal(size=len(states)))
+    actor.theta_raw.grad = None
+    (v * actor(obs_batch).double().view(-1)).sum().backward()
+    grad = actor.theta_raw.grad.clone()
+    raw0, fd, step = actor.theta_raw.detach().clone(), torch.zeros_like(grad), 1e-5
+    with torch.no_grad():
+        for i in range(len(raw0)):
+            values = []
+            for h in (step, -step):
+                actor.theta_raw.copy_(raw0)
+                actor.theta_raw[i] += h
+                values.append(float((v * actor(obs_batch).double().view(-1)).sum()))
+            fd[i] = (values[0] - values[1]) / (2 * step)
+    assert float((grad - fd).abs().max() / fd.abs().max()) < 1e-3, (grad, fd)
