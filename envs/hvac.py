@@ -254,7 +254,7 @@ RL_DEFAULTS = TaskDefaults(
     # a critic that sees ~100 steps (25 h, the daily price and weather cycle) ahead instead of
     # 10 (2.5 h, shorter than the building's time constants). Measured, 3000 steps: it does not
     # keep TD3 from degrading the MPC (−12.56 → −32.7 at γ = 0.99, −33.8 at γ = 0.9, seeds 1, 2);
-    # see the README's hvac section for the cause
+    # the cause is open (README: TD3 on hvac and cartpole)
     gamma=0.99,
     q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1e-4, learn=("backoff",),
                                  episode_length=STEPS_PER_DAY),
