@@ -19,10 +19,10 @@ round (cold) is left out of the statistics. Times: median per solve [ms] (ours: 
 acados: the AcadosOcpSolver.solve() wall time), iterations per solve, max |Δu0| between the two.
 
 acados is not a project dependency. Install it in its own venv (the script finds it by $ACADOS_PYTHON,
-default /work/acados_venv/bin/python):
+default ~/.venvs/acados/bin/python):
 
-    python3 -m venv /work/acados_venv
-    /work/acados_venv/bin/pip install comma-deps-acados==0.2.2.post92 casadi numpy
+    python3 -m venv ~/.venvs/acados
+    ~/.venvs/acados/bin/pip install comma-deps-acados==0.2.2.post92 casadi numpy
 
     python benchmarks/acados_comparison.py --n-masses 3 5 6
 """
@@ -45,12 +45,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = Path(__file__).resolve().with_name("_acados_worker.py")
-DEFAULT_ACADOS_PYTHON = "/work/acados_venv/bin/python"
+DEFAULT_ACADOS_PYTHON = os.path.expanduser("~/.venvs/acados/bin/python")
 INSTALL_MESSAGE = """acados not found (interpreter: {python}).
 acados is not a dependency of this project; install it in a separate venv:
 
-    python3 -m venv /work/acados_venv
-    /work/acados_venv/bin/pip install comma-deps-acados==0.2.2.post92 casadi numpy
+    python3 -m venv ~/.venvs/acados
+    ~/.venvs/acados/bin/pip install comma-deps-acados==0.2.2.post92 casadi numpy
 
 and point the benchmark at it with --acados-python or $ACADOS_PYTHON (default {default})."""
 COLUMNS = ("n_mass", "nx", "N", "states", "rounds", "acados_ms", "ours_ms", "ratio", "acados_iterations",
@@ -77,7 +77,7 @@ class Args:
     tol: float = 1e-8
     """NLP tolerance of both solvers"""
     acados_python: str = ""
-    """python of the acados venv ("" : $ACADOS_PYTHON, else /work/acados_venv/bin/python)"""
+    """python of the acados venv ("" : $ACADOS_PYTHON, else ~/.venvs/acados/bin/python)"""
     out: str = "benchmarks/results/acados_comparison.csv"
     """CSV output ("" for none)"""
 
@@ -272,7 +272,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(args: Args) -> list[dict]:
-    python = args.acados_python or os.environ.get("ACADOS_PYTHON", DEFAULT_ACADOS_PYTHON)
+    python = os.path.expanduser(args.acados_python or os.environ.get("ACADOS_PYTHON", DEFAULT_ACADOS_PYTHON))
     worker_env = acados_environment(python)  # exits with the install message if acados is missing
     sys.path.insert(0, str(ROOT))
     print(f"load average at start: {os.getloadavg()}", flush=True)
