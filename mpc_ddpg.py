@@ -64,11 +64,11 @@ class Args:
     env_kwargs: tuple[str, ...] = ()
     """task options key=value, given to the task's env and/or make_mpc, whichever takes them (e.g. n_mass=5 on chain_mass)"""
     horizon: int | None = None
-    """MPC horizon N"""
+    """MPC horizon N (None: the task's RL_DEFAULTS.horizon)"""
     learn: tuple[str, ...] | None = None
-    """learnable θ groups passed to envs.make_mpc"""
+    """learnable θ groups passed to envs.make_mpc (None: the task's RL_DEFAULTS.learn)"""
     solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
-    """NLP solver of the MPC"""
+    """NLP solver of the MPC (None: the task's RL_DEFAULTS.solver, else its make_mpc's)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -80,19 +80,19 @@ class Args:
     theta_transform: Literal["exp", "square"] = "exp"
     """keeps the positive θ entries positive: θ = exp(raw) or θ = raw²"""
     theta_bounds: tuple[str, ...] | None = None
-    """box bounds 'name=lo,hi' per θ group or entry (e.g. l=0.02,0.06 k_0_2=0.5,2)"""
+    """box bounds 'name=lo,hi' per θ group or entry, e.g. l=0.02,0.06 k_0_2=0.5,2 (None: the task's RL_DEFAULTS.theta_bounds)"""
 
     # Algorithm specific arguments
     total_timesteps: int | None = None
-    """total timesteps of the experiments"""
+    """total timesteps of the experiments (None: the task's RL_DEFAULTS.total_timesteps)"""
     learning_rate: float = 1e-3
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
-    """the learning rate of the MPC actor's raw θ"""
+    """the learning rate of the MPC actor's raw θ (None: the task's RL_DEFAULTS.theta_lr)"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float | None = None
-    """the discount factor gamma (per env step)"""
+    """the discount factor gamma per env step (None: the task's RL_DEFAULTS.gamma)"""
     tau: float = 0.005
     """target smoothing coefficient"""
     batch_size: int = 32

@@ -125,19 +125,19 @@ class Args:
     override the task's Q-learning env options (RL_DEFAULTS.q_learning.env_options), e.g.
     violation_cost=penalty cost_at_successor=False on linear_system (the paper's MDP as written)"""
     horizon: int | None = None
-    """MPC horizon N"""
+    """MPC horizon N (None: the task's RL_DEFAULTS.q_learning.horizon)"""
     solver: Literal["ipopt", "fatrop"] = "ipopt"
     """NLP solver of the MPC"""
     learn: tuple[str, ...] | None = None
-    """learnable θ blocks passed to the env's make_mpc"""
+    """learnable θ blocks passed to the env's make_mpc (None: the task's RL_DEFAULTS.q_learning.learn)"""
     gamma: float = 0.9
     """discount factor (of the TD target and of the MPC cost)"""
     total_episodes: int = 30
     """number of training episodes"""
     episode_length: int | None = None
-    """environment steps per episode"""
+    """environment steps per episode (None: the task's RL_DEFAULTS.q_learning.episode_length)"""
     learning_rate: float | None = None
-    """initial step size α of θ ← θ + α δ ∇θQ"""
+    """initial step size α of θ ← θ + α δ ∇θQ (None: the task's RL_DEFAULTS.q_learning.learning_rate)"""
     anneal_lr: bool = False
     """anneal α linearly per episode: α_e = α (1 − e / total_episodes)"""
     max_grad_norm: float = 0.0
