@@ -1,7 +1,9 @@
 """What the scripts' checkpoints need (mpc_td3.py, mpc_ddpg.py, mpc_q_learning.py): MPC Solutions
-as tensors and plain values (so that torch.load(weights_only=True) reads them), the states of the
-random number generators, and SIGINT/SIGTERM that stop a training loop instead of killing it."""
+as tensors and plain values (so that torch.load(weights_only=True) reads them), the safe loading
+of a saved file, the states of the random number generators, and SIGINT/SIGTERM that stop a
+training loop instead of killing it."""
 
+import os
 import random
 import signal
 import threading
@@ -90,3 +92,22 @@ def stop_on_signals() -> threading.Event:
             signal.signal(sig, handler)
         stop.previous = previous
     return stop
+
+
+def load_saved(path: str, flag: str, script: str) -> dict:
+    """A file that `script`.py saved, read with torch.load(weights_only=True): a pickle that would
+    run code is rejected, not executed. A missing file, any other file or one written by another
+    program exits with one line naming the problem (flag: the option that named the file)."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {flag} {path}: no such file")
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
+        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
+                         f"saved by {script}.py ({type(e).__name__})") from None
+    written_by = saved.get("script") if isinstance(saved, dict) else None
+    if written_by != script:
+        origin = f"written by {written_by}.py" if isinstance(written_by, str) else \
+            "it has no 'script' field (another program or an older version)"
+        raise SystemExit(f"error: {flag} {path}: not a model of {script}.py, {origin}")
+    return saved

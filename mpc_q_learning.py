@@ -101,7 +101,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import envs
-from checkpointing import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
+from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 from mpc_core import MPC, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
@@ -392,17 +392,7 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
 def load_model(path: str, flag: str = "--load-model") -> dict:
     """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
     run code is rejected, not executed). Any other file exits with one line naming the problem."""
-    if not os.path.isfile(path):
-        raise SystemExit(f"error: {flag} {path}: no such file")
-    try:
-        saved = torch.load(path, weights_only=True)
-    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
-        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
-                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
-    script = saved.get("script") if isinstance(saved, dict) else None
-    if script != SCRIPT:
-        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
-        raise SystemExit(f"error: {flag} {path}: not a model of {SCRIPT}.py, {origin}")
+    saved = load_saved(path, flag, SCRIPT)
     if not isinstance(saved.get("theta"), dict):
         raise SystemExit(f"error: {flag} {path}: a {SCRIPT}.py model without θ")
     return saved

@@ -43,7 +43,7 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
-from checkpointing import pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
+from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 from mpc_core import MPCLayer
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -407,17 +407,7 @@ def save_model(path: str, args: Args, actor, step: int | None = None, resume: di
 def load_model(path: str, flag: str = "--eval-model") -> dict:
     """A model saved by this script's save_model, read with weights_only=True (a pickle that would
     run code is rejected, not executed). Any other file exits with one line naming the problem."""
-    if not os.path.isfile(path):
-        raise SystemExit(f"error: {flag} {path}: no such file")
-    try:
-        checkpoint = torch.load(path, weights_only=True)
-    except Exception as e:  # noqa: BLE001 (a hostile or foreign pickle, a corrupt or non-torch file)
-        raise SystemExit(f"error: {flag} {path}: not loaded, it is not a model of tensors and plain values "
-                         f"saved by {SCRIPT}.py ({type(e).__name__})") from None
-    script = checkpoint.get("script") if isinstance(checkpoint, dict) else None
-    if script != SCRIPT:
-        origin = f"written by {script}.py" if isinstance(script, str) else "it has no 'script' field (another program or an older version)"
-        raise SystemExit(f"error: {flag} {path}: not a model of {SCRIPT}.py, {origin}")
+    checkpoint = load_saved(path, flag, SCRIPT)
     unknown = set(checkpoint.get("args", {})) - {f.name for f in fields(Args)}
     if unknown or not {"args", "theta", "actor"} <= set(checkpoint):
         raise SystemExit(f"error: {flag} {path}: a {SCRIPT}.py model of another version (unknown args {sorted(unknown)})")

@@ -97,9 +97,14 @@ def test_saved_mlp_model_holds_only_plain_values_and_evaluates(tmp_path, monkeyp
 
 
 def test_every_torch_load_uses_weights_only():
+    # the scripts read saved files through checkpointing.load_saved, which loads with weights_only=True
+    shared = re.findall(r"torch\.load\(([^)]*)\)", (ROOT / "checkpointing.py").read_text())
+    assert shared and all("weights_only=True" in call for call in shared), shared
     for name in ("mpc_td3.py", "mpc_ddpg.py", "mpc_q_learning.py"):
-        calls = re.findall(r"torch\.load\(([^)]*)\)", (ROOT / name).read_text())
-        assert calls and all("weights_only=True" in call for call in calls), (name, calls)
+        text = (ROOT / name).read_text()
+        calls = re.findall(r"torch\.load\(([^)]*)\)", text)
+        assert all("weights_only=True" in call for call in calls), (name, calls)
+        assert "load_saved(path, flag, SCRIPT)" in text, name
 
 
 def test_missing_model_from_the_command_line_exits_without_traceback(tmp_path):
