@@ -90,6 +90,7 @@ import shutil
 import signal
 import sys
 import time
+import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
@@ -102,7 +103,7 @@ from tqdm import tqdm
 
 import envs
 from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
-from mpc_core import MPC, Solution
+from mpc_core import MPC, SOLVERS, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
@@ -126,8 +127,9 @@ class Args:
     violation_cost=penalty cost_at_successor=False on linear_system (the paper's MDP as written)"""
     horizon: int | None = None
     """MPC horizon N (None: the task's RL_DEFAULTS.q_learning.horizon)"""
-    solver: Literal["ipopt", "fatrop"] = "ipopt"
-    """NLP solver of the MPC"""
+    solver: Literal[SOLVERS] | None = None
+    """NLP solver of the MPC (None: the task's RL_DEFAULTS.q_learning.solver, else ipopt;
+    linear_system: sqp_hpipm, its MPC being a QP)"""
     learn: tuple[str, ...] | None = None
     """learnable θ blocks passed to the env's make_mpc (None: the task's RL_DEFAULTS.q_learning.learn)"""
     gamma: float = 0.9
@@ -200,6 +202,7 @@ class Timer:
     gradient: float = 0.0
     total: float = 0.0
     n_gradients: int = 0
+    q_reused: int = 0  # Q-solutions taken from the V-solution at the same s (q_from_v), no solve
     solve_times: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
 
@@ -214,6 +217,59 @@ class Timer:
         self.solve_times.append(sol.solve_time)
         self.iterations.append(sol.iterations)
         return sol
+
+    def q_solve_at(self, mpc: MPC, obs: np.ndarray, action: np.ndarray, sol_v: Solution) -> Solution:
+        """Q(s, a) from the V-solution at s when a is its u0 (q_from_v), else a Q-solve warm-started from it."""
+        t0 = time.perf_counter()
+        sol = q_from_v(mpc, sol_v, action)
+        if sol is None:
+            return self.solve(mpc, "Q", obs, action=action, warm_start=sol_v)
+        self.q_solve += time.perf_counter() - t0
+        self.q_reused += 1
+        self.solve_times.append(sol.solve_time)
+        self.iterations.append(sol.iterations)
+        return sol
+
+
+def q_from_v(mpc: MPC, sol_v: Solution, action: np.ndarray) -> Solution | None:
+    """Q_θ(s, a) without a solve when a is the V-solution's own u0 at the current θ: the
+    V-solution at s is then the Q-solution (the same primal point and objective; the multiplier
+    of u0's bound becomes that of u0 = a, as in the V -> Q warm start), which is what a Q-solve
+    warm-started from it returns after 0 iterations. None when that does not hold (exploration
+    noise, failed V-solve, θ changed since the V-solve): then solve."""
+    iu0, rows, idx_a = _v_to_q_layout(mpc)
+    theta_in_P = mpc.transcription("V").theta_in_P
+    if (sol_v.kind != "V" or not sol_v.success or not np.array_equal(action, sol_v.u0)
+            or np.max(np.abs(sol_v.w[iu0] - action)) > mpc.tol
+            or not np.array_equal(sol_v.P[theta_in_P], mpc.theta)):
+        return None
+    ng = rows.size + idx_a.size
+    lam_g, g = np.empty(ng), None
+    lam_g[rows] = sol_v.lam_g
+    lam_g[idx_a] = sol_v.lam_x[iu0]
+    lam_x = sol_v.lam_x.copy()
+    lam_x[iu0] = 0.0
+    if sol_v.g is not None:
+        g = np.empty(ng)
+        g[rows] = sol_v.g
+        g[idx_a] = sol_v.w[iu0] - action
+    P = sol_v.P.copy()
+    P[mpc.nx:mpc.nx + mpc.nu] = action
+    return Solution(success=True, status=sol_v.status, iterations=0, solve_time=0.0, u0=np.array(action, dtype=float),
+                    value=sol_v.value, x=sol_v.x, u=sol_v.u, kind="Q", w=sol_v.w, lam_g=lam_g, lam_x=lam_x, P=P,
+                    solver=sol_v.solver, g=g)
+
+
+_LAYOUTS: "weakref.WeakKeyDictionary[MPC, tuple]" = weakref.WeakKeyDictionary()
+
+
+def _v_to_q_layout(mpc: MPC) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u0's indices in w, the Q-problem's rows that the V-problem also has, in order, the rows of
+    u0 = a), per MPC."""
+    if mpc not in _LAYOUTS:
+        V, Q = mpc.transcription("V"), mpc.transcription("Q")
+        _LAYOUTS[mpc] = (np.asarray(V.idx_u[0]), np.setdiff1d(np.arange(Q.ng), Q.idx_a), np.asarray(Q.idx_a))
+    return _LAYOUTS[mpc]
 
 
 def solve_at(mpc: MPC, task: str, obs: np.ndarray, **kwargs) -> Solution:
@@ -475,6 +531,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     horizon = args.horizon if args.horizon is not None else defaults.horizon
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults.learning_rate
     learn = args.learn or defaults.learn
+    solver = args.solver or defaults.solver or "ipopt"
     episode_length = args.episode_length or defaults.episode_length
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -488,7 +545,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     except ValueError as e:  # a task option that the env rejects
         raise SystemExit(f"error: --env-kwargs: {e}") from None
     try:
-        mpc = envs.make_mpc(args.env, N=horizon, solver=args.solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+        mpc = envs.make_mpc(args.env, N=horizon, solver=solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
     except ValueError as e:  # --learn names that the env's MPC does not have
         raise SystemExit(f"error: --learn: {e}") from None
     if checkpoint is not None:
@@ -504,7 +561,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     os.makedirs(os.path.join(run_dir, "episodes"), exist_ok=True)
     # a resumed run appends to the run's TensorBoard events; those after the checkpoint are dropped
     writer = SummaryWriter(run_dir, purge_step=None if state is None else state["global_step"] + 1)
-    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn,
+    hyperparameters = {**vars(args), "horizon": horizon, "learning_rate": learning_rate, "learn": learn, "solver": solver,
                        "episode_length": episode_length}
     plain_args = {key: list(value) if isinstance(value, tuple) else value for key, value in hyperparameters.items()}
     if state is None:
@@ -527,6 +584,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     buffer: deque[Transition] = deque(maxlen=max(args.buffer_size, 1))
     training_rows, global_step, total_failures, total_skipped, total_clipped = [], 0, 0, 0, 0
     episode_costs, episode_violations = [], []
+    episode_times = []  # wall time [s] of each episode of this process (the whole loop: solves, env, updates, outputs)
     sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
     n_episodes = args.total_episodes + (1 if args.final_eval else 0)
     start_episode, rows = 0, []
@@ -548,7 +606,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     def save_checkpoint(episodes_done: int) -> None:
         """θ and everything the rest of the run reads, written atomically (a kill while writing
         leaves the previous checkpoint whole); only tensors and plain values."""
-        timer_totals = {key: getattr(timer, key) for key in ("v_solve", "q_solve", "gradient", "total", "n_gradients")}
+        timer_totals = {key: getattr(timer, key) for key in ("v_solve", "q_solve", "gradient", "total", "n_gradients",
+                                                             "q_reused")}
         training_state = {
             "episode": episodes_done, "global_step": global_step, "training_rows": training_rows,
             "episode_costs": episode_costs, "episode_violations": episode_violations,
@@ -597,7 +656,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             if noise_std > 0.0:
                 noise = rng.normal(0.0, noise_std, action.shape) * (a_high - a_low) / 2
                 action = np.clip(action + noise, a_low, a_high)
-            sol_q = timer.solve(mpc, "Q", obs, action=action, warm_start=sol_v)
+            sol_q = timer.q_solve_at(mpc, obs, action, sol_v)
             next_obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
             # V(s+) is also the policy solve of the next step. With per-step updates θ changes
@@ -666,7 +725,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         for name, value in zip(mpc.theta_names, mpc.theta):
             writer.add_scalar(f"theta/{name}", value, global_step)
         writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
-        timer.total += time.perf_counter() - episode_start
+        episode_times.append(time.perf_counter() - episode_start)
+        timer.total += episode_times[-1]
         episodes_done = episode + 1
         save_checkpoint(episodes_done)
         if stop.is_set() or episodes_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
@@ -713,6 +773,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
+        "episode_times": episode_times, "q_reused": timer.q_reused, "solver": solver,
         "figures": figures, "outputs": outputs, "interrupted": interrupted, "episodes": episodes_done,
         "training_rows": training_rows,
     }

@@ -166,5 +166,8 @@ RL_DEFAULTS = TaskDefaults(
         env_options={"violation_cost": "indicator", "cost_at_successor": True},
         plot_lines={"b": float(np.mean([E_LOW, E_HIGH]))},  # b_0 should learn the mean disturbance
         plot_bounds={f"x_{i}": (float(lo), float(hi)) for i, (lo, hi) in enumerate(zip(S_LB, S_UB))},
+        # the MPC is a QP (linear model in x, u; quadratic cost; linear constraints): the exact-Hessian
+        # SQP takes one iteration, HPIPM's Riccati recursion solves it (~5x faster per step than IPOPT)
+        solver="sqp_hpipm",
     ),
 )

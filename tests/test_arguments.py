@@ -80,7 +80,7 @@ def test_bad_argument_exits_with_one_line_and_creates_nothing(script, argv, mess
 
 
 CHOICES = [(script, flag, value) for script in (mpc_td3, mpc_ddpg, mpc_q_learning)
-           for flag, value in (("--solver", "foo"), ("--env", "Pendulum-v1"))] + [(mpc_q_learning, "--solver", "sqp_hpipm")]
+           for flag, value in (("--solver", "foo"), ("--env", "Pendulum-v1"))]
 
 
 @pytest.mark.parametrize("script,flag,value", CHOICES, ids=[f"{s.SCRIPT}:{f}={v}" for s, f, v in CHOICES])

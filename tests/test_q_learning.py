@@ -320,3 +320,57 @@ def test_paper_case_study_with_the_papers_settings(tmp_path):
     assert -0.12 < b0[-1] < -0.05 and np.ptp(b0[-10:]) < 0.005, b0  # settled, beyond the mean disturbance
     assert max(abs(out["theta"][f"f_{i}"]) for i in range(3)) < 0.01
     assert out["failures"] == 0 and len(out["figures"]) == 2
+
+
+def test_solver_is_the_tasks_q_learning_default():
+    """--solver None takes RL_DEFAULTS.q_learning.solver (linear_system: sqp_hpipm, its MPC being a
+    QP), else ipopt; an explicit --solver wins; the run records the solver it used."""
+    assert ql.Args().solver is None
+    assert envs.rl_defaults("linear_system").q_learning.solver == "sqp_hpipm"
+    for task in ql.TaskName.__args__:
+        assert envs.rl_defaults(task).q_learning.solver in (None, "ipopt", "fatrop", "sqp_hpipm")
+    assert tyro.cli(ql.Args, args=["--solver", "sqp_hpipm"]).solver == "sqp_hpipm"
+
+
+def test_short_run_uses_the_tasks_solver_and_takes_q_from_v(short_run):
+    """Without exploration the action is the V-solution's u0: every Q(s, a) comes from the V-solution
+    at s (q_from_v), no Q-solve."""
+    args, out = short_run
+    assert out["solver"] == "sqp_hpipm"
+    assert out["q_reused"] == out["n_steps"]
+
+
+@pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])
+def test_q_from_v_is_the_q_solution(solver):
+    """Q(s, u0*(s)) from the V-solution at s equals a cold Q-solve: value, ∇θQ, the multipliers (the
+    bound multiplier of u0 becomes that of u0 = a), also with u0 at its bound; it is a valid warm start."""
+    mpc = envs.make_mpc("linear_system", N=N_SHORT, solver=solver)
+    tol = 1e-7 if solver == "ipopt" else 1e-8
+    for s in ([0.5, 0.5], [0.02, 0.9], [-0.05, 0.3], [0.9, -0.8]):  # u0 = -1 (at its bound) at [0.02, 0.9]
+        s = np.array(s)
+        sol_v = mpc.solve(s)
+        sol_q = ql.q_from_v(mpc, sol_v, sol_v.u0)
+        cold = mpc.solve(s, action=sol_v.u0)
+        assert sol_q.kind == "Q" and sol_q.success and sol_q.iterations == 0
+        assert sol_q.value == pytest.approx(cold.value, abs=tol)
+        np.testing.assert_allclose(mpc.value_gradient(sol_q), mpc.value_gradient(cold), atol=10 * tol)
+        np.testing.assert_allclose(sol_q.lam_g, cold.lam_g, atol=10 * tol)
+        np.testing.assert_allclose(sol_q.P, cold.P)
+        warm = mpc.solve(s, action=sol_v.u0, warm_start=sol_q)
+        assert warm.success and warm.value == pytest.approx(cold.value, abs=tol)
+    sol_v = mpc.solve(np.array([0.02, 0.9]))
+    assert sol_v.u0 == pytest.approx(-1.0)
+    zeta = ql.q_from_v(mpc, sol_v, sol_v.u0).lam_g[mpc.transcription("Q").idx_a]
+    assert zeta == pytest.approx(sol_v.lam_x[mpc.transcription("V").idx_u[0]]) and abs(zeta[0]) > 0.01
+
+
+def test_q_from_v_declines_when_it_would_not_be_the_q_solution():
+    mpc = envs.make_mpc("linear_system", N=N_SHORT, solver="sqp_hpipm")
+    sol_v = mpc.solve(np.array([0.5, 0.5]))
+    assert ql.q_from_v(mpc, sol_v, sol_v.u0 + 0.1) is None  # another action (exploration)
+    failed = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1).solve(np.array([0.5, 0.5]))
+    assert not failed.success and ql.q_from_v(mpc, failed, failed.u0) is None
+    mpc.theta = mpc.theta + 1e-3  # θ updated since the V-solve
+    assert ql.q_from_v(mpc, sol_v, sol_v.u0) is None
+    assert ql.q_from_v(mpc, ql.q_from_v(envs.make_mpc("linear_system", N=N_SHORT), sol_v, sol_v.u0) or sol_v,
+                       sol_v.u0) is None  # a Q-solution is not a V-solution
