@@ -292,8 +292,8 @@ def test_linear_schedule():
 def test_paper_settings_remove_the_violations_quickly(tmp_path):
     """The defaults (the paper's settings: α = 1e-4, no exploration, one mean TD update per
     episode; the authors' env cost) on a short horizon, seed 1: the violations of the first two
-    episodes are gone after two updates (measured: 40, 42, 0, 0, then 0 in the evaluation), and
-    b_0 backs off beyond the mean disturbance -0.05 (measured: -0.084)."""
+    episodes are gone after two updates (measured: 39, 45, 0, 0, then 0 in the evaluation), and
+    b_0 backs off beyond the mean disturbance -0.05 (measured: -0.073)."""
     out = ql.main(ql.Args(horizon=N_SHORT, total_episodes=4, runs_dir=str(tmp_path), progress_bar=False))
     violations, costs = out["episode_violations"], out["episode_costs"]  # 4 training episodes + evaluation
     assert violations[0] >= 20  # the initial model drives s_0 below its bound
@@ -306,9 +306,9 @@ def test_paper_settings_remove_the_violations_quickly(tmp_path):
 @pytest.mark.slow
 def test_paper_case_study_with_the_papers_settings(tmp_path):
     """`python mpc_q_learning.py` (N = 40, 30 × 100 steps, the paper's settings), seed 1: the
-    violations are gone within 20 episodes (measured: 46, 49, then 0), b_0 settles beyond the
-    mean disturbance -0.05 (measured: -0.095), f stays of order 1e-3, and the episode cost falls
-    by more than two orders of magnitude (4609 → 8.2)."""
+    violations are gone within 20 episodes (measured: 45, 48, then 0), b_0 settles beyond the
+    mean disturbance -0.05 (measured: -0.092), f stays of order 1e-3, and the episode cost falls
+    by more than two orders of magnitude (4509 → 7.8)."""
     out = ql.main(ql.Args(runs_dir=str(tmp_path), progress_bar=False, plot=True))
     violations, costs = out["episode_violations"], out["episode_costs"]
     assert len(violations) == 31 and violations[0] >= 20
