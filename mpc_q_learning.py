@@ -597,6 +597,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     training_rows, global_step, total_failures, total_skipped, total_clipped = [], 0, 0, 0, 0
     episode_costs, episode_violations = [], []
     episode_times = []  # wall time [s] of each episode of this process (the whole loop: solves, env, updates, outputs)
+    episode_splits = []  # its parts [s]: V-solves, Q-solves (or q_from_v), ∇θQ, the rest; and its steps
     sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
     n_episodes = args.total_episodes + (1 if args.final_eval else 0)
     start_episode, rows = 0, []
@@ -662,6 +663,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
                 update_norms.append(norm)
 
         solves_before, gradients_before = len(timer.solve_times), timer.gradient
+        split_before = (timer.v_solve, timer.q_solve, timer.gradient)
         done = False
         while not done:
             action = sol_v.u0
@@ -738,6 +740,9 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             writer.add_scalar(f"theta/{name}", value, global_step)
         writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
         episode_times.append(time.perf_counter() - episode_start)
+        v, q, g = (now - before for now, before in zip((timer.v_solve, timer.q_solve, timer.gradient), split_before))
+        episode_splits.append({"v_solve": v, "q_solve": q, "gradient": g, "rest": episode_times[-1] - v - q - g,
+                               "steps": len(rows)})
         timer.total += episode_times[-1]
         episodes_done = episode + 1
         save_checkpoint(episodes_done)
@@ -785,7 +790,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
                           "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
         "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "episode_times": episode_times, "q_reused": timer.q_reused, "solver": solver,
+        "episode_times": episode_times, "episode_splits": episode_splits, "q_reused": timer.q_reused, "solver": solver,
         "figures": figures, "outputs": outputs, "interrupted": interrupted, "episodes": episodes_done,
         "training_rows": training_rows,
     }

@@ -7,7 +7,8 @@ mean of δ ∇θQ (α = 1e-4, γ = 0.9, no exploration).
 
     ours   mpc_q_learning.main with the task's defaults (solver: RL_DEFAULTS.q_learning.solver,
            sqp_hpipm), in this process; its per-episode wall time (everything the loop does:
-           solves, env, updates, CSV/TensorBoard/checkpoint writes), and its V/Q/gradient/rest split
+           solves, env, updates, CSV/TensorBoard/checkpoint writes), and its split into V-solves,
+           Q (q_from_v), ∇θQ and the rest (the mean over the timed episodes)
     peer   mpcrl 1.4.1 + csnlp 1.6.8, LstdQLearningAgent with a first-order GradientDescent, the same
            MPC written with csnlp (benchmarks/_mpcrl_worker.py, a subprocess in the mpcrl venv); its
            per-episode wall time of agent.train. Solver: ipopt (csnlp's default; default here) and/or
@@ -135,12 +136,13 @@ def benchmark(N: int, args: Args, peer_python: str | None) -> list[dict]:
             info = peer_info.setdefault(solver, {"failed_steps": 0, "V_s0": out["V_s0"], "peer": out["peer"]})
             info["failed_steps"] += out["failed_steps"]
         s = run_ours(N, args.episodes, args.seed)
-        steps = s["n_steps"] / len(s["episode_times"])
+        steps = s["episode_splits"][0]["steps"]
         ours_times += [t / steps for t in s["episode_times"][1:]]
-        parts.append(s["time_per_step"])
+        parts += s["episode_splits"][1:]
         summaries.append(s)
     ours_ms = 1e3 * float(np.median(ours_times))
-    split = {k: 1e3 * float(np.mean([p[k] for p in parts])) for k in ("v_solve", "q_solve", "gradient", "rest")}
+    # the parts: mean over the timed episodes (they add up to the mean, which the median may differ from)
+    split = {k: 1e3 * float(np.mean([p[k] / p["steps"] for p in parts])) for k in ("v_solve", "q_solve", "gradient", "rest")}
     base = {"N": N, "episode_length": int(round(steps)), "timed_episodes": args.episodes, "rounds": args.rounds,
             "ours_solver": summaries[0]["solver"], "ours_ms": ours_ms, "ours_v_ms": split["v_solve"],
             "ours_q_ms": split["q_solve"], "ours_gradient_ms": split["gradient"], "ours_rest_ms": split["rest"],
