@@ -25,7 +25,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import hashlib
-import multiprocessing
 import os
 import platform
 import shutil
@@ -58,6 +57,9 @@ REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver'
 ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT solve as ill-conditioned
 REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix
 REFINEMENT_STEPS = 5  # iterative-refinement steps after a regularized solve
+# CasADi's symbolic construction is not thread-safe: every Function built on first use (solvers,
+# stage blocks, sensitivity pipelines) is built while holding this lock
+_BUILD_LOCK = threading.RLock()
 
 
 # --------------------------------------------------------------------------------------
@@ -310,14 +312,19 @@ class MPC:
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
         jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
-            steps) to C and use them for the sensitivities and as the Hessian of the Lagrangian
-            of the "ipopt" and "sqp_hpipm" solvers. None (default): compile if a C compiler
+            steps) to C and use them for the sensitivities and, in the "ipopt" and "sqp_hpipm"
+            solvers, for the Hessian of the Lagrangian, the objective gradient and the
+            constraint Jacobian (assembled from the stages). None (default): compile if a C compiler
             exists, else CasADi's virtual machine with one warning per process; True: compile
             (VM with a warning if that fails); False: VM. Compiled code is cached on disk
             (`cache_dir()`: $MPC_RL_CACHE_DIR, else ~/.cache/mpc-rl), keyed by the generated
             C source: the first process compiles for seconds (~15 s for chain_mass with
             n_mass=5), later ones with the same problem load it (`compile_stats()`).
             `self.jit` is the resolved bool.
+
+    Solves and sensitivities may run in several threads at once (`solve_batch(workers=...)`,
+    `parallel_map`): each thread builds its own solver instances, and Functions built on
+    first use are built under one lock.
     """
 
     def __init__(
@@ -369,9 +376,12 @@ class MPC:
         self.p_stage0 = self._parse_p_stage(p_stage0, np.zeros((self.N + 1, self.n_p_stage)))
 
         self._problems = {"V": _Transcription(ocp, with_action=False), "Q": _Transcription(ocp, with_action=True)}
-        self._solvers: dict[tuple[str, str, bool], ca.Function] = {}
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        # nlpsol Functions keep per-call state, so each thread has its own (built from one spec)
+        self._solver_specs: dict[tuple, tuple[str, str, dict, dict]] = {}
+        self._thread_local = threading.local()
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._pool_workers = 0
+        self._count_lock = threading.Lock()
         self.degenerate_gradients = 0  # sensitivities so far whose KKT matrix was singular or ill-conditioned
 
     # ---- θ and p handling -------------------------------------------------------------
@@ -486,48 +496,66 @@ class MPC:
 
     # ---- solvers --------------------------------------------------------------------------
 
-    def _get_solver(self, kind: str, solver: str, warm: bool, tol: float | None = None) -> ca.Function:
-        """The nlpsol of one (problem kind, solver, warm, tol) combination, built on first use
-        (tol None: the MPC's tolerance)."""
+    def _get_solver(self, kind: str, solver: str, warm: bool, tol: float | None = None) -> "_SolverBuffer":
+        """The nlpsol of one (problem kind, solver, warm, tol) combination for the calling thread,
+        built on first use (tol None: the MPC's tolerance)."""
         key = (kind, solver, warm, tol)
-        if key not in self._solvers:
-            tol_nlp = self.tol if tol is None else tol
-            prob = self._problems[kind]
-            nlp = {"x": prob.w, "f": prob.f, "g": prob.g, "p": prob.P}
-            opts: dict[str, Any] = {"print_time": False}
-            if solver == "ipopt":
-                opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": tol_nlp,
-                             "ipopt.max_iter": self.max_iter})
-                if warm:
-                    opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
-                                 "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_bound_frac": 1e-9,
-                                 "ipopt.warm_start_slack_bound_push": 1e-9,
-                                 "ipopt.warm_start_slack_bound_frac": 1e-9,
-                                 "ipopt.warm_start_mult_bound_push": 1e-9})
-            elif solver == "sqp_hpipm":  # exact-Hessian SQP, structured QPs (Riccati) by HPIPM
-                s, qp_tol = prob.stage_structure, min(HPIPM_TOL, tol_nlp)
-                opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": tol_nlp, "tol_du": tol_nlp,
-                             "print_header": False, "print_iteration": False, "print_status": False,
-                             "qpsol_options": {"N": s["N"], "nx": s["nx"], "nu": s["nu"], "ng": s["ng"],
-                                               "error_on_fail": False,
-                                               "hpipm": {"mode": HPIPM_MODE, "iter_max": 100, "res_g_max": qp_tol,
-                                                         "res_b_max": qp_tol, "res_d_max": qp_tol,
-                                                         "res_m_max": qp_tol}}})
-            else:  # fatrop
-                opts.update({"structure_detection": "manual", **prob.stage_structure,
-                             "equality": [bool(e) for e in prob.is_equality],
-                             "fatrop.print_level": 0, "fatrop.tol": tol_nlp, "fatrop.max_iter": self.max_iter})
-                if warm:
-                    opts.update({"fatrop.mu_init": WARM_MU_INIT, "fatrop.bound_push": 1e-9, "fatrop.bound_frac": 1e-9})
-            opts.update({k: v for k, v in self.solver_options.items() if k.split(".")[0] in (solver, "print_time")})
-            if self.jit and solver in ("ipopt", "sqp_hpipm"):  # compiled stage-wise Hessian of the Lagrangian
-                opts["hess_lag"] = prob.stage_kkt(True).hessian_function(upper=solver == "ipopt")
-            plugin = "sqpmethod" if solver == "sqp_hpipm" else solver
-            if solver == "sqp_hpipm":  # plugin options given as "sqpmethod.<name>"
-                opts.update({k.split(".", 1)[1]: v for k, v in self.solver_options.items()
-                             if k.startswith("sqpmethod.")})
-            self._solvers[key] = ca.nlpsol(f"mpc_{kind}_{solver}_{'warm' if warm else 'cold'}", plugin, nlp, opts)
-        return self._solvers[key]
+        solvers = self._thread_local.__dict__.setdefault("solvers", {})
+        if key not in solvers:
+            with _BUILD_LOCK:
+                if key not in self._solver_specs:
+                    self._solver_specs[key] = self._solver_spec(*key)
+                name, plugin, nlp, opts = self._solver_specs[key]
+                solvers[key] = _SolverBuffer(ca.nlpsol(name, plugin, nlp, opts))
+        return solvers[key]
+
+    def _solver_spec(self, kind: str, solver: str, warm: bool, tol: float | None) -> tuple[str, str, dict, dict]:
+        """(name, plugin, nlp, options) of ca.nlpsol for one combination of `_get_solver`."""
+        tol_nlp = self.tol if tol is None else tol
+        prob = self._problems[kind]
+        nlp = {"x": prob.w, "f": prob.f, "g": prob.g, "p": prob.P}
+        opts: dict[str, Any] = {"print_time": False}
+        if solver == "ipopt":
+            opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": tol_nlp,
+                         "ipopt.max_iter": self.max_iter})
+            if warm:
+                opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
+                             "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_bound_frac": 1e-9,
+                             "ipopt.warm_start_slack_bound_push": 1e-9,
+                             "ipopt.warm_start_slack_bound_frac": 1e-9,
+                             "ipopt.warm_start_mult_bound_push": 1e-9})
+        elif solver == "sqp_hpipm":  # exact-Hessian SQP, structured QPs (Riccati) by HPIPM
+            s, qp_tol = prob.stage_structure, min(HPIPM_TOL, tol_nlp)
+            opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": tol_nlp, "tol_du": tol_nlp,
+                         "print_header": False, "print_iteration": False, "print_status": False,
+                         "qpsol_options": {"N": s["N"], "nx": s["nx"], "nu": s["nu"], "ng": s["ng"],
+                                           "error_on_fail": False,
+                                           "hpipm": {"mode": HPIPM_MODE, "iter_max": 100, "res_g_max": qp_tol,
+                                                     "res_b_max": qp_tol, "res_d_max": qp_tol,
+                                                     "res_m_max": qp_tol}}})
+        else:  # fatrop
+            opts.update({"structure_detection": "manual", **prob.stage_structure,
+                         "equality": [bool(e) for e in prob.is_equality],
+                         "fatrop.print_level": 0, "fatrop.tol": tol_nlp, "fatrop.max_iter": self.max_iter})
+            if warm:
+                opts.update({"fatrop.mu_init": WARM_MU_INIT, "fatrop.bound_push": 1e-9, "fatrop.bound_frac": 1e-9})
+        opts.update({k: v for k, v in self.solver_options.items() if k.split(".")[0] in (solver, "print_time")})
+        if self.jit and solver in ("ipopt", "sqp_hpipm"):  # compiled stage-wise derivatives
+            stages = prob.stage_kkt(True)
+            opts["hess_lag"] = stages.hessian_function(upper=solver == "ipopt")
+            jac_fg = stages.jac_fg_function()
+            if solver == "sqp_hpipm":
+                opts["jac_fg"] = jac_fg
+            else:
+                x, p = ca.MX.sym("x", prob.nw), ca.MX.sym("p", prob.P.numel())
+                f, grad_f, g, jac_g = jac_fg(x, p)
+                opts["grad_f"] = ca.Function("stagewise_grad_f", [x, p], [f, grad_f], ["x", "p"], ["f", "grad_f_x"])
+                opts["jac_g"] = ca.Function("stagewise_jac_g", [x, p], [g, jac_g], ["x", "p"], ["g", "jac_g_x"])
+        plugin = "sqpmethod" if solver == "sqp_hpipm" else solver
+        if solver == "sqp_hpipm":  # plugin options given as "sqpmethod.<name>"
+            opts.update({k.split(".", 1)[1]: v for k, v in self.solver_options.items()
+                         if k.startswith("sqpmethod.")})
+        return f"mpc_{kind}_{solver}_{'warm' if warm else 'cold'}", plugin, nlp, opts
 
     # ---- solving -----------------------------------------------------------------------
 
@@ -612,15 +640,11 @@ class MPC:
         guess = self._initial_guess(kind, P, warm_start)
         t0 = time.perf_counter()
         try:
-            res = nlpsol(p=P, lbx=prob.lbw, ubx=prob.ubw, lbg=prob.lbg, ubg=prob.ubg, **guess)
-            stats = nlpsol.stats()
+            res, stats = nlpsol(p=P, lbx=prob.lbw, ubx=prob.ubw, lbg=prob.lbg, ubg=prob.ubg, **guess)
             status = str(stats.get("return_status", "unknown"))
             success = bool(stats.get("success", False)) or status in IPOPT_SUCCESS
             iterations = int(stats.get("iter_count", 0))
-            w = np.asarray(res["x"]).ravel()
-            lam_g, lam_x = np.asarray(res["lam_g"]).ravel(), np.asarray(res["lam_x"]).ravel()
-            g = np.asarray(res["g"]).ravel()
-            value = float(res["f"])
+            w, lam_g, lam_x, g, value = res["x"], res["lam_g"], res["lam_x"], res["g"], float(res["f"][0])
         except RuntimeError as err:  # an exception inside the solver plugin
             status, success, iterations = f"exception: {str(err).splitlines()[-1][:200]}", False, 0
             w = guess["x0"].copy()
@@ -669,8 +693,8 @@ class MPC:
         actions: None or (B, nu) (Q-problems); theta, p: one value for all, or per-sample
         arrays (B, n_theta) / (B, n_p); p_stage: one value for all (as in `solve`) or
         per-sample (B, N+1, n_p_stage); warm_starts: None or a list of B Solutions/None.
-        workers > 1 spreads the solves over that many forked worker processes (kept alive
-        between calls).
+        workers > 1 spreads the solves over that many threads (CasADi releases the GIL while
+        it solves; each thread has its own solver instances), in contiguous chunks.
         """
         S = np.asarray(S, dtype=float)
         if S.ndim != 2 or S.shape[1] != self.nx:
@@ -711,29 +735,35 @@ class MPC:
         else:
             p_stages = [self._parse_p_stage(p_stage)] * B
         jobs = list(zip(S, thetas, acts, ps, warm_starts, p_stages))
-        if workers <= 1 or B == 1:
-            return [self.solve(*job) for job in jobs]
-        pool = self._worker_pool(workers)
-        chunk = max(1, B // (4 * workers))
-        return list(pool.map(_worker_solve, jobs, chunksize=chunk))
+        return self.parallel_map(lambda job: self.solve(*job), jobs, workers)
 
-    def _worker_pool(self, workers: int) -> concurrent.futures.ProcessPoolExecutor:
-        if self._pool is None or self._pool_workers != workers:
+    def parallel_map(self, fn, items: Sequence, workers: int) -> list:
+        """[fn(item) for item in items], spread over `workers` threads in contiguous chunks (the
+        calling thread takes the first chunk; the others run in a pool kept between calls).
+        fn must only call this MPC's solves and sensitivities (they are thread-safe)."""
+        items = list(items)
+        workers = max(1, min(int(workers), len(items)))
+        if workers == 1:
+            return [fn(item) for item in items]
+        if self._pool is None or self._pool_workers < workers - 1:
             self.close()
-            ctx = multiprocessing.get_context("fork")
-            self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(self,))
-            self._pool_workers = workers
-        return self._pool
+            self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers - 1, thread_name_prefix="mpc")
+            self._pool_workers = workers - 1
+        bounds = np.linspace(0, len(items), workers + 1).astype(int)
+        chunks = [items[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+        futures = [self._pool.submit(lambda chunk: [fn(item) for item in chunk], chunk) for chunk in chunks[1:]]
+        first = [fn(item) for item in chunks[0]]
+        return first + [out for future in futures for out in future.result()]
 
     def close(self) -> None:
-        """Shut down the worker processes of solve_batch, if any."""
+        """Shut down the threads of solve_batch and parallel_map, if any."""
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            self._pool_workers = 0
 
     def __getstate__(self) -> dict:
-        raise TypeError("MPC objects are not picklable; solve_batch(workers=...) forks them instead")
+        raise TypeError("MPC objects are not picklable (they hold CasADi solvers and threads)")
 
     # ---- sensitivities ---------------------------------------------------------------------
 
@@ -913,7 +943,8 @@ class MPC:
             g_theta = -stages.theta_adjoint(kkt.w, kkt.lam_g, sol.P, y)
             result = g_theta, y[prob.nw + prob.idx_s]
         if kkt.degenerate and not kkt.counted:
-            self.degenerate_gradients += 1
+            with self._count_lock:
+                self.degenerate_gradients += 1
             kkt.counted = True
         return result
 
@@ -966,7 +997,7 @@ class MPCLayer(torch.nn.Module):
     counts the failed solves: their actions are clipped fallbacks, their values 0, and
     their gradients zero. After a policy backward, `n_degenerate` counts the gradients
     whose KKT system was singular or ill-conditioned (regularized best effort, see
-    MPC.active_set). `workers` > 1 spreads batch solves over processes.
+    MPC.active_set). `workers` > 1 spreads the batch solves and their backward over threads.
     """
 
     def __init__(self, mpc: MPC, workers: int = 1) -> None:
@@ -1155,16 +1186,59 @@ class _Transcription:
     def stage_kkt(self, jit: bool = False) -> "_StageKKT":
         """The per-stage KKT assembly of this transcription (built on first use)."""
         if jit not in self._stage_kkt:
-            self._stage_kkt[jit] = _StageKKT(self.ocp, self, jit)
+            with _BUILD_LOCK:
+                if jit not in self._stage_kkt:
+                    self._stage_kkt[jit] = _StageKKT(self.ocp, self, jit)
         return self._stage_kkt[jit]
+
+
+class _SolverBuffer:
+    """An nlpsol evaluated on numpy arrays allocated once (Function.buffer): a keyword call
+    converts its eight inputs and five outputs between numpy and CasADi, ~0.2 ms per solve
+    for chain_mass (n_mass=3, N=10), a fifth of a warm solve. One instance per thread (an
+    nlpsol keeps per-call state); `stats()` are the last call's (the buffer's memory sums its
+    timers and call counters over calls: they are differenced).
+
+    f(**inputs) -> ({output name: new array}, stats); inputs not given are zero (lam_x0, lam_g0).
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._buffer, self._evaluate = fn.buffer()
+        self._in = {fn.name_in(i): np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())}
+        self._out = {fn.name_out(i): np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())}
+        for i, a in enumerate(self._in.values()):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out.values()):
+            self._buffer.set_res(i, memoryview(a))
+        self._stats: dict = {}
+        self._totals: dict = {}
+
+    def __call__(self, **inputs: np.ndarray) -> tuple[dict[str, np.ndarray], dict]:
+        unknown = set(inputs) - set(self._in)
+        if unknown:
+            raise ValueError(f"{self.fn.name()}: unknown inputs {sorted(unknown)}")
+        for name, buf in self._in.items():
+            buf[:] = inputs[name] if name in inputs else 0.0
+        self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError(f"{self.fn.name()} failed (return code {self._buffer.ret()})")
+        stats = self._buffer.stats()
+        for key, value in stats.items():
+            if key.startswith(("t_wall_", "t_proc_", "n_call_")):
+                stats[key], self._totals[key] = value - self._totals.get(key, 0), value
+        self._stats = stats
+        return {name: out.copy() for name, out in self._out.items()}, self._stats
+
+    def stats(self) -> dict:
+        return self._stats
 
 
 class _BufferedFunction:
     """A Function with dense inputs and outputs, evaluated on numpy arrays allocated once
     (CasADi's Function.buffer). A plain call converts every input number to CasADi (~0.1 µs
     each) and sets up the work vectors anew; for the policy-sensitivity pipeline of chain_mass
-    (n_mass=5, N=40) that was ~0.4 of its 1.2 ms. Calls are serialized by a lock (the buffers
-    are shared).
+    (n_mass=5, N=40) that was ~0.4 of its 1.2 ms. Each thread gets its own buffers.
 
     f(*args) -> tuple of outputs, each a new (rows, columns) array; inputs of any layout with
     the right number of entries (column-major, as CasADi).
@@ -1175,24 +1249,32 @@ class _BufferedFunction:
                 not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
             raise ValueError(f"{fn.name()}: _BufferedFunction needs dense inputs and outputs")
         self.fn = fn
-        self._buffer, self._evaluate = fn.buffer()
-        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]  # column-major nonzeros
-        self._out = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         self._out_shapes = [fn.size_out(i) for i in range(fn.n_out())]
-        for i, a in enumerate(self._in):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._out):
-            self._buffer.set_res(i, memoryview(a))
-        self._lock = threading.Lock()
+        self._local = threading.local()
+
+    def _buffers(self) -> tuple:
+        """(buffer, evaluate, inputs, outputs) of the calling thread, allocated on its first call."""
+        if not hasattr(self._local, "buffers"):
+            fn = self.fn
+            with _BUILD_LOCK:
+                buffer, evaluate = fn.buffer()
+            inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]  # column-major nonzeros
+            outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+            for i, a in enumerate(inputs):
+                buffer.set_arg(i, memoryview(a))
+            for i, a in enumerate(outputs):
+                buffer.set_res(i, memoryview(a))
+            self._local.buffers = buffer, evaluate, inputs, outputs
+        return self._local.buffers
 
     def __call__(self, *args: Any) -> tuple[np.ndarray, ...]:
-        with self._lock:
-            for buf, a in zip(self._in, args, strict=True):
-                buf[:] = np.asarray(a, float).ravel(order="F")
-            self._evaluate()
-            if self._buffer.ret() != 0:
-                raise RuntimeError(f"evaluating {self.fn.name()} failed (return code {self._buffer.ret()})")
-            return tuple(out.reshape(shape, order="F").copy() for out, shape in zip(self._out, self._out_shapes))
+        buffer, evaluate, inputs, outputs = self._buffers()
+        for buf, a in zip(inputs, args, strict=True):
+            buf[:] = np.asarray(a, float).ravel(order="F")
+        evaluate()
+        if buffer.ret() != 0:
+            raise RuntimeError(f"evaluating {self.fn.name()} failed (return code {buffer.ret()})")
+        return tuple(out.reshape(shape, order="F").copy() for out, shape in zip(outputs, self._out_shapes))
 
 
 def _mirror_upper(m: ca.SX) -> ca.SX:
@@ -1246,6 +1328,14 @@ class _StageKKT:
         stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
         terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
         self.stage_map = stage.map(N)
+        # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
+        obj = c * (ocp.stage_cost + ocp.slack_penalty(sig))
+        objN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True))
+        self.stage_fg_map = _stage_function("stage_fg", [z, th, pp, c],
+                                            [obj, ca.gradient(obj, z), cons, _nonzeros(J)], jit).map(N)
+        self.terminal_fg = _stage_function("terminal_fg", [zN, th, pp, c],
+                                           [objN, ca.gradient(objN, zN), consN, _nonzeros(JN)], jit)
+        self.cost_offset = ca.Function("cost_offset", [th, ocp.p_flat], [ocp.cost_offset])
         self.stage_adj, self._adjoint_maps = stage_adj, {}  # maps over N·m stage-columns, by m
         self.terminal, self.terminal_adj = terminal, terminal_adj
         self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
@@ -1289,6 +1379,8 @@ class _StageKKT:
         self.nz, self.nr, self.nh, self.nzN, self.nhf = z.numel(), nu + nh, nh, zN.numel(), nhf
         self.H_ij, self.HN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (H, HN))
         self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
+        self.idx_a, self.idx_gap, self.idx_h, self.ng = np.asarray(prob.idx_a, int), prob.idx_gap, prob.idx_h, ng
+        self.J_ij, self.JN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (J, JN))
         add_block(H.sparsity(), self.var_idx, self.var_idx, False)
         add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
         add_block(HN.sparsity(), self.varN_idx[:, None], self.varN_idx[:, None], False)
@@ -1332,6 +1424,39 @@ class _StageKKT:
         sparsity = ca.Sparsity.triplet(nw, nw, rows[order].tolist(), cols[order].tolist())
         H = ca.MX(sparsity, values[order.tolist()])
         return ca.Function("stagewise_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"])
+
+    def jac_fg_function(self) -> ca.Function:
+        """Objective, its gradient, constraints and their Jacobian from the (compiled) stage
+        terms, as sqpmethod's `jac_fg` option wants it: (x, p) -> (f, grad_f_x, g, jac_g_x)."""
+        nz, N, nw, nx = self.nz, self.var_idx.shape[1], self.nw, self.idx_x.shape[1]
+        x, p = ca.MX.sym("x", nw), ca.MX.sym("p", self._n_P)
+        th, PL = self._split_P_symbolic(p)
+        Z = ca.reshape(x[self.var_idx.ravel(order="F").tolist()], nz, N)
+        obj, grad, cons, Jv = self.stage_fg_map(Z, th, PL[:, :N], ca.DM(self.discount))
+        objN, gradN, consN, JNv = self.terminal_fg(x[self.varN_idx.tolist()], th, PL[:, N], self.discountN)
+        f = self.cost_offset(th, p[self.p_in_P.start:self.p_in_P.stop]) + ca.sum2(obj) + objN
+        # every variable belongs to exactly one stage: permute the stacked stage gradients
+        var_order = np.concatenate([self.var_idx.ravel(order="F"), self.varN_idx])
+        grad_f = ca.vertcat(ca.vec(grad), gradN)[np.argsort(var_order).tolist()]
+        s, a = p[:nx], p[nx:nx + self.idx_a.size]
+        X_next = ca.reshape(x[self.idx_x[1:].T.ravel(order="F").tolist()], nx, N)
+        pieces = [ca.vec(X_next + cons[:nx, :]), ca.vec(cons[nx:, :]), x[self.idx_x[0].tolist()] - s,
+                  x[self.idx_u0[:self.idx_a.size].tolist()] - a, consN]
+        row_order = np.concatenate([self.idx_gap.ravel(), self.idx_h.ravel(), self.idx_s, self.idx_a, self.conN_idx])
+        g = ca.vertcat(*pieces)[np.argsort(row_order).tolist()]
+        ji, jj = self.J_ij
+        jni, jnj = self.JN_ij
+        n_unit = self.idx_gap.size + self.idx_s.size + self.idx_a.size
+        rows = np.concatenate([self.con_idx[ji].T.ravel(), self.conN_idx[jni], self.idx_gap.ravel(), self.idx_s,
+                               self.idx_a])
+        cols = np.concatenate([self.var_idx[jj].T.ravel(), self.varN_idx[jnj], self.idx_x[1:].ravel(), self.idx_x[0],
+                               self.idx_u0[:self.idx_a.size]])
+        values = ca.vertcat(ca.vec(Jv), JNv, ca.DM.ones(n_unit))
+        order = np.lexsort((rows, cols))  # column-major (CCS) order
+        sparsity = ca.Sparsity.triplet(self.ng, nw, rows[order].tolist(), cols[order].tolist())
+        jac = ca.MX(sparsity, values[order.tolist()])
+        return ca.Function("stagewise_jac_fg", [x, p], [f, grad_f, g, jac], ["x", "p"],
+                           ["f", "grad_f_x", "g", "jac_g_x"])
 
     def _riccati_steps(self) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
         """(backward step, terminal step, stage and terminal θ-adjoints) of the Riccati recursion.
@@ -1387,6 +1512,12 @@ class _StageKKT:
         u, σ and h rows), which also keeps the conversion of the inputs to CasADi short."""
         if m in self._pipelines:
             return self._pipelines[m]
+        with _BUILD_LOCK:
+            if m not in self._pipelines:
+                self._pipelines[m] = self._build_sensitivity(m)
+        return self._pipelines[m]
+
+    def _build_sensitivity(self, m: int) -> "_BufferedFunction":
         if "steps" not in self._pipelines:
             self._pipelines["steps"] = self._riccati_steps()
         backward, terminal, adjoint, adjointN = self._pipelines["steps"]
@@ -1438,8 +1569,7 @@ class _StageKKT:
                                       rhoN[self.nzN - nx:, j]) for j in range(m)])
         # -yᵀ∂F/∂θ, and the multiplier of x_0 = s, which is yᵀ∂F/∂s (x_0 - s = 0 is the only row with s)
         fn = ca.Function(f"policy_sensitivity_{m}", [w, lam_g, P, mask, V], [ca.densify(-(grad + gradN)), ca.densify(lam0)])
-        self._pipelines[m] = _BufferedFunction(fn)
-        return self._pipelines[m]
+        return _BufferedFunction(fn)
 
     def _split_P(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(θ, PL) from P: PL (n_p + n_p_stage, N + 1), column k = [p; p_stage_k] of stage k."""
@@ -1478,7 +1608,8 @@ class _StageKKT:
         th, PL = self._split_P(P)
         N, m = self.var_idx.shape[1], Y.shape[1]
         if m not in self._adjoint_maps:
-            self._adjoint_maps[m] = self.stage_adj.map(N * m)
+            with _BUILD_LOCK:
+                self._adjoint_maps.setdefault(m, self.stage_adj.map(N * m))
         Y_w, Y_l = Y[:self.nw], Y[self.nw:]
         out = self._adjoint_maps[m](
             np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)), th, np.tile(PL[:, :N], (1, m)),
@@ -1684,21 +1815,8 @@ def _solve_kkt(K: sp.csc_matrix, rhs: np.ndarray, n_primal: int) -> tuple[np.nda
 
 
 # --------------------------------------------------------------------------------------
-# Internals: batch workers and the torch autograd Functions
+# Internals: the torch autograd Functions
 # --------------------------------------------------------------------------------------
-
-
-_WORKER_MPC: MPC | None = None
-
-
-def _worker_init(mpc: MPC) -> None:
-    global _WORKER_MPC
-    _WORKER_MPC = mpc
-
-
-def _worker_solve(job: tuple) -> Solution:
-    assert _WORKER_MPC is not None
-    return _WORKER_MPC.solve(*job)
 
 
 class _PolicyFunction(torch.autograd.Function):
@@ -1716,7 +1834,7 @@ class _PolicyFunction(torch.autograd.Function):
         g = grad_a.detach().cpu().numpy()
         t0 = time.perf_counter()
         before = mpc.degenerate_gradients
-        vjps = [mpc.policy_vjps(sol, g[i]) for i, sol in enumerate(ctx.sols)]
+        vjps = mpc.parallel_map(lambda i: mpc.policy_vjps(ctx.sols[i], g[i]), range(len(ctx.sols)), ctx.layer.workers)
         ctx.layer.last_sensitivity_time = time.perf_counter() - t0
         ctx.layer.n_degenerate = mpc.degenerate_gradients - before
         grad_theta = np.sum([gt for gt, _ in vjps], axis=0)
@@ -1739,7 +1857,8 @@ class _ValueFunction(torch.autograd.Function):
     def backward(ctx, grad_v: torch.Tensor):
         mpc = ctx.layer.mpc
         g = grad_v.detach().cpu().numpy()
-        grads_P = np.stack([g[i] * mpc.lagrangian_gradient(sol) for i, sol in enumerate(ctx.sols)])
+        grads_P = np.stack(mpc.parallel_map(lambda i: g[i] * mpc.lagrangian_gradient(ctx.sols[i]),
+                                            range(len(ctx.sols)), ctx.layer.workers))
         theta_slice = mpc.transcription("V").theta_in_P
         grad_theta = torch.as_tensor(grads_P[:, theta_slice].sum(axis=0), dtype=torch.float64)
         grad_obs = torch.as_tensor(grads_P[:, :mpc.nx], dtype=torch.float64)

@@ -1,0 +1,126 @@
+"""Batch throughput of the torch layer: samples per second of MPCLayer forward + policy backward.
+
+One batch of B cold states (no warm starts), a = layer(obs), then (a·v).sum().backward() with a
+random cotangent v, which gives vᵀ∂π/∂θ and vᵀ∂π/∂s per sample. States: linear_system uniform
+in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each configuration is
+timed REPEATS times in one process, interleaved; the median is reported. Rows:
+
+    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm + threads
+    chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads
+
+and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
+virtual machine for every derivative) on one thread. Targets (issue 11): ≥ 1000 samples/s on
+linear_system and ≥ 600 on chain_mass on this 2-core machine.
+
+    python benchmarks/batch_throughput.py            # ~1 min on 2 idle cores
+"""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import csv
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402
+from envs import linear_system  # noqa: E402
+from mpc_core import MPCLayer  # noqa: E402
+
+torch.set_num_threads(1)
+
+COLUMNS = ("task", "solver", "jit", "workers", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
+           "target")
+TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
+
+
+@dataclasses.dataclass
+class Args:
+    batch: int = 256
+    """states per batch"""
+    repeats: int = 3
+    """timed batches per configuration (the median is reported)"""
+    workers: int = 2
+    """threads of the parallel rows"""
+    out: str = "benchmarks/results/batch_throughput.csv"
+    """CSV output ("" for none)"""
+
+
+def cold_states(task: str, batch: int) -> tuple[np.ndarray, dict]:
+    if task == "linear_system":
+        rng = np.random.default_rng(0)
+        return rng.uniform(linear_system.S_LB, linear_system.S_UB, size=(batch, 2)), {"N": 40}
+    env = envs.make_env("chain_mass", n_mass=3)
+    return np.array([env.reset(seed=i)[0] for i in range(batch)]), {"N": 10, "n_mass": 3}
+
+
+def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, float, int]:
+    """(forward s, backward s, failed solves) of one batch."""
+    theta = torch.as_tensor(layer.mpc.theta).requires_grad_()
+    obs = torch.as_tensor(S).requires_grad_()
+    t0 = time.perf_counter()
+    a = layer(obs, theta=theta)
+    t1 = time.perf_counter()
+    (a * v).sum().backward()
+    t2 = time.perf_counter()
+    return t1 - t0, t2 - t1, layer.n_failed
+
+
+def main(args: Args) -> list[dict]:
+    configs = [("linear_system", "ipopt", None, 1), ("linear_system", "sqp_hpipm", None, 1),
+               ("linear_system", "sqp_hpipm", None, args.workers), ("linear_system", "sqp_hpipm", False, 1),
+               ("chain_mass", "sqp_hpipm", None, 1), ("chain_mass", "sqp_hpipm", None, args.workers),
+               ("chain_mass", "sqp_hpipm", False, 1)]
+    batches, layers = {}, {}
+    for task, solver, jit, workers in configs:
+        if task not in batches:
+            batches[task] = cold_states(task, args.batch)
+        S, size = batches[task]
+        key = (task, solver, jit)
+        if key not in layers:
+            layers[key] = envs.make_mpc(task, solver=solver, jit=jit, **size)
+            layers[key].solve(S[0])  # builds the solver (and loads or compiles its Functions)
+    v = {task: torch.as_tensor(np.random.default_rng(1).standard_normal((args.batch, layers[(task, "sqp_hpipm", None)].nu)))
+         for task in batches}
+    times = {c: [] for c in configs}
+    for _ in range(args.repeats):  # interleaved, so that a load change hits every configuration
+        for task, solver, jit, workers in configs:
+            layer = MPCLayer(layers[(task, solver, jit)], workers=workers)
+            times[(task, solver, jit, workers)].append(time_batch(layer, batches[task][0], v[task]))
+    rows = []
+    for (task, solver, jit, workers), ts in times.items():
+        fwd, bwd, failed = (float(np.median([t[i] for t in ts])) for i in range(3))
+        rows.append({"task": task, "solver": solver, "jit": "default" if jit is None else jit, "workers": workers,
+                     "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
+                     "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "target": TARGETS[task]})
+    for mpc in layers.values():
+        mpc.close()
+    print(f"{'task':14s} {'solver':10s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
+          f"{'failed':>6s}   (per sample; batch {args.batch}, cold states)")
+    for r in rows:
+        print(f"{r['task']:14s} {r['solver']:10s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
+              f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d}")
+    for task, target in TARGETS.items():
+        best = max(r["samples_per_s"] for r in rows if r["task"] == task)
+        base = next(r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False)
+        print(f"{task}: best {best:.0f} samples/s ({best / base:.1f}x the jit=False baseline), target {target:.0f}: "
+              f"{'met' if best >= target else 'NOT met'}")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.out, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,124 @@
+"""The fast paths of the forward solve and the batch layer, checked against independent references:
+
+- the compiled stage-wise objective gradient and constraint Jacobian (`jac_fg` of sqpmethod,
+  `grad_f`/`jac_g` of IPOPT) against CasADi's own AD of the whole transcription, on every task;
+- thread-parallel `solve_batch` and `MPCLayer` backward (workers=2) against the sequential
+  results, at closed-loop chain_mass states with input bounds active;
+- the buffered nlpsol call: per-call statistics (not summed over calls) and failure handling.
+"""
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+
+import envs
+import mpc_core
+
+TASK_SIZES = {"chain_mass": dict(n_mass=3, N=8), "linear_system": dict(N=12), "hvac": dict(N=8),
+              "cartpole": dict(N=6), "cstr": dict(N=6)}
+
+
+def reset_state(task: str, mpc, seed: int = 0):
+    env_kwargs = {"n_mass": 3} if task == "chain_mass" else {}
+    obs = envs.make_env(task, **env_kwargs).reset(seed=seed)[0]
+    return envs.mpc_inputs(task, obs, mpc.N)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_stagewise_jac_fg_equals_casadi_ad_of_the_transcription(task):
+    mpc = envs.make_mpc(task, **TASK_SIZES[task])
+    state, p_stage = reset_state(task, mpc)
+    sol = mpc.solve(state, p_stage=p_stage)
+    rng = np.random.default_rng(1)
+    for kind in ("V", "Q"):
+        prob = mpc.transcription(kind)
+        reference = ca.Function("reference", [prob.w, prob.P],
+                                [prob.f, ca.gradient(prob.f, prob.w), prob.g, ca.jacobian(prob.g, prob.w)])
+        stagewise = prob.stage_kkt(True).jac_fg_function()
+        P = sol.P.copy()
+        P[mpc.nx:mpc.nx + mpc.nu] = sol.u0 + 0.01  # the Q-problem's action enters g (u0 - a)
+        for _ in range(3):
+            w = sol.w + 1e-2 * rng.standard_normal(prob.nw)
+            ours, theirs = stagewise(w, P), reference(w, P)
+            for name, a, b in zip(("f", "grad_f", "g", "jac_g"), ours, theirs):
+                np.testing.assert_allclose(np.array(ca.densify(a)), np.array(ca.densify(b)), rtol=1e-12, atol=1e-12,
+                                           err_msg=f"{task} {kind}: {name}")
+            assert stagewise.sparsity_out(3) == reference.sparsity_out(3)
+
+
+@pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])
+def test_compiled_derivatives_give_the_same_solutions_as_casadi_ad(solver):
+    fast = envs.make_mpc("chain_mass", n_mass=3, N=8, solver=solver)
+    plain = envs.make_mpc("chain_mass", n_mass=3, N=8, solver=solver, jit=False)
+    env = envs.make_env("chain_mass", n_mass=3)
+    s, _ = env.reset(seed=3)
+    for _ in range(5):
+        a, b = fast.solve(s), plain.solve(s)
+        assert a.success and b.success
+        assert a.iterations == b.iterations
+        np.testing.assert_allclose(a.u0, b.u0, atol=1e-9)
+        s, *_ = env.step(a.u0)
+
+
+def closed_loop_batch(mpc, env, n: int, seed: int):
+    """n closed-loop states of the true env under π + noise, with their shifted warm starts."""
+    rng = np.random.default_rng(seed)
+    s, _ = env.reset(seed=seed)
+    S, warm, ws = [], [], None
+    for _ in range(n):
+        sol = mpc.solve(s, warm_start=ws)
+        S.append(s), warm.append(ws)
+        noise = 0.5 * rng.standard_normal(mpc.nu) * (mpc.ocp.u_ub - mpc.ocp.u_lb) / 2
+        s, *_ = env.step(np.clip(sol.u0 + noise, mpc.ocp.u_lb, mpc.ocp.u_ub))
+        ws = mpc.shift(sol)
+    return np.array(S), warm
+
+
+def test_threaded_batch_and_backward_equal_sequential():
+    mpc = envs.make_mpc("chain_mass", n_mass=3, N=8)
+    env = envs.make_env("chain_mass", n_mass=3)
+    S, warm = closed_loop_batch(mpc, env, 24, seed=5)
+    seq = mpc.solve_batch(S, warm_starts=warm, workers=1)
+    assert any(np.any(np.isclose(sol.u0, mpc.ocp.u_lb) | np.isclose(sol.u0, mpc.ocp.u_ub)) for sol in seq), \
+        "no sampled state has an input at its bound"
+    for _ in range(3):  # repeated: a race between the threads' solvers would show as a mismatch
+        par = mpc.solve_batch(S, warm_starts=warm, workers=2)
+        for a, b in zip(seq, par):
+            assert (a.success, a.iterations) == (b.success, b.iterations)
+            np.testing.assert_array_equal(a.w, b.w)
+    outputs = []
+    for workers in (1, 2):
+        layer = mpc_core.MPCLayer(mpc, workers=workers)
+        obs = torch.as_tensor(S).requires_grad_()
+        theta = torch.as_tensor(mpc.theta).requires_grad_()
+        v = torch.as_tensor(np.random.default_rng(0).standard_normal((len(S), mpc.nu)))
+        (layer(obs, theta=theta, warm_starts=warm) * v).sum().backward()
+        grad_policy = (theta.grad.clone(), obs.grad.clone())
+        theta.grad, obs.grad = None, None
+        layer.value(obs, theta=theta, warm_starts=warm).sum().backward()
+        outputs.append((*grad_policy, theta.grad.clone(), obs.grad.clone()))
+    mpc.close()
+    for a, b in zip(*outputs):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert outputs[0][0].abs().max() > 0
+
+
+def test_buffered_solver_reports_each_calls_own_statistics():
+    mpc = envs.make_mpc("linear_system", N=10, solver="ipopt")
+    s = np.array([0.5, 0.5])
+    cold = mpc.solve(s)
+    warm = mpc.solve(s, warm_start=cold)
+    again = mpc.solve(s)
+    assert cold.iterations == again.iterations > warm.iterations
+    stats = mpc._get_solver("V", "ipopt", False).stats()
+    assert stats["iter_count"] == cold.iterations
+    assert 0 < stats["n_call_nlp_jac_g"] <= 2 * cold.iterations + 2  # this call's count, not a running sum
+
+
+def test_a_solve_that_fails_inside_the_plugin_is_reported_not_raised():
+    mpc = envs.make_mpc("chain_mass", n_mass=3, N=8)
+    sol = mpc.solve(np.zeros(mpc.nx))  # all masses at one point: the spring force is 0/0
+    assert not sol.success
+    assert np.all(np.isfinite(sol.u0))
+    assert np.all(sol.u0 >= mpc.ocp.u_lb) and np.all(sol.u0 <= mpc.ocp.u_ub)
