@@ -743,7 +743,7 @@ class MPC:
         fn must only call this MPC's solves and sensitivities (they are thread-safe)."""
         items = list(items)
         workers = max(1, min(int(workers), len(items)))
-        if workers == 1:
+        if workers == 1 or getattr(self._thread_local, "in_pool", False):  # no nested pools (deadlock)
             return [fn(item) for item in items]
         if self._pool is None or self._pool_workers < workers - 1:
             self.close()
@@ -751,7 +751,12 @@ class MPC:
             self._pool_workers = workers - 1
         bounds = np.linspace(0, len(items), workers + 1).astype(int)
         chunks = [items[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
-        futures = [self._pool.submit(lambda chunk: [fn(item) for item in chunk], chunk) for chunk in chunks[1:]]
+
+        def run_chunk(chunk: list) -> list:
+            self._thread_local.in_pool = True
+            return [fn(item) for item in chunk]
+
+        futures = [self._pool.submit(run_chunk, chunk) for chunk in chunks[1:]]
         first = [fn(item) for item in chunks[0]]
         return first + [out for future in futures for out in future.result()]
 
