@@ -308,7 +308,7 @@ def test_paper_case_study_with_the_papers_settings(tmp_path):
     """`python mpc_q_learning.py` (N = 40, 30 × 100 steps, the paper's settings), seed 1: the
     violations are gone within 20 episodes (measured: 45, 48, then 0), b_0 settles beyond the
     mean disturbance -0.05 (measured: -0.092), f stays of order 1e-3, and the episode cost falls
-    by more than two orders of magnitude (4509 → 7.8)."""
+    by more than two orders of magnitude (4509 → 7.7)."""
     out = ql.main(ql.Args(runs_dir=str(tmp_path), progress_bar=False, plot=True))
     violations, costs = out["episode_violations"], out["episode_costs"]
     assert len(violations) == 31 and violations[0] >= 20
