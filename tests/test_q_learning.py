@@ -277,8 +277,10 @@ def test_per_step_replay_run_with_decaying_exploration(tmp_path):
     acc.Reload()
     np.testing.assert_allclose([e.value for e in acc.Scalars("charts/exploration_noise")], [0.2, 0.1])
     # 25 updates from step 5 on, each re-solving 4 replayed Q- and V-problems: solve time
-    # dominates everything else in a step
-    assert out["time_per_step"]["q_solve"] > 2 * out["time_per_step"]["gradient"]
+    # dominates the gradients (measured with sqp_hpipm: Q 2.6, V 2.6, ∇θQ 0.27 ms per step; a
+    # loaded machine has made a gradient pass take 3.7 ms, hence the margin)
+    tps = out["time_per_step"]
+    assert tps["q_solve"] + tps["v_solve"] > tps["gradient"]
     _, episode = read_csv(os.path.join(out["run_dir"], "episodes", "episode_0.csv"))
     assert episode.shape == (15, 5)
 
