@@ -6,8 +6,9 @@ Builds our linear_system Q-learning problem (envs/linear_system.py: its env, wit
 Q-learning defaults' cost, and the same MPC: V0, b, f, A, B learned, 4 slacks per stage on
 x_0..x_{N-1} with weight ½·w, γ^k-discounted stage cost, γ^N ½ x_Nᵀ S_N x_N) with csnlp, solved
 by IPOPT (csnlp's default) or by fatrop with the options of mpcrl's own Q-learning example
-(examples/gradient-based-onpolicy/q_learning.py; it fails on ~15% of the steps here), and trains it with mpcrl's LstdQLearningAgent in our episode layout: 100 steps per episode,
-one first-order update per episode with the mean of δ ∇θQ over the episode's transitions,
+(examples/gradient-based-onpolicy/q_learning.py; it fails on ~15% of the steps here), and trains
+it with mpcrl's LstdQLearningAgent in our episode layout: 100 steps per episode, one
+first-order update per episode with the mean of δ ∇θQ over the episode's transitions,
 α = 1e-4, γ = 0.9, no exploration. Prints one JSON line: per-episode wall times [s], steps per
 episode, V(s0) and u0 at the initial θ (to check that the problem is ours), final θ.
 
@@ -115,7 +116,6 @@ def main() -> None:
     mpc = build_mpc(args.horizon, args.gamma, args.solver)
     init = {"V0": np.zeros(1), "b": np.zeros(NX), "f": np.zeros(NX + NU), "A": ls.A_NOMINAL,
             "B": ls.B_NOMINAL.reshape(NX, NU)}
-    # mpcrl's LearnableParameter flattens column-major; A's θ entries then read A_0_0, A_1_0, A_0_1, A_1_1
     learnable = LearnableParametersDict(LearnableParameter(n, np.shape(v), v) for n, v in init.items())
     agent = TimedAgent(
         mpc=mpc, learnable_parameters=learnable, discount_factor=args.gamma,
@@ -133,7 +133,7 @@ def main() -> None:
         warnings.simplefilter("always")
         agent.train(env=env, episodes=args.episodes, seed=args.seed, raises=False)
     failures = sum("Mpc failure" in str(w.message) for w in caught)
-    theta = {n: np.asarray(p.value).ravel(order="F").tolist() for n, p in agent.learnable_parameters.items()}
+    theta = {n: np.asarray(p.value).tolist() for n, p in agent.learnable_parameters.items()}
     print(json.dumps({"peer": f"mpcrl {mpcrl.__version__}", "solver": args.solver, "horizon": args.horizon,
                       "episode_length": args.episode_length, "episode_times": agent.episode_times,
                       "build_time": build_time, "failed_steps": failures, "V_s0": v_s0, "u0_s0": u_s0, "theta": theta}))

@@ -2,6 +2,9 @@
 
 import csv
 import math
+import os
+
+import pytest
 
 from benchmarks import training_speed
 
@@ -26,3 +29,24 @@ def test_an_interpreter_without_mpcrl_is_skipped(capsys):
 
     assert training_speed.find_peer(sys.executable) is None  # the project's venv has no mpcrl
     assert "import mpcrl, csnlp" in capsys.readouterr().out
+
+
+PEER = training_speed.find_peer(os.path.expanduser(os.environ.get("MPCRL_PYTHON", training_speed.DEFAULT_PEER_PYTHON)))
+
+
+@pytest.mark.skipif(PEER is None, reason="no mpcrl venv (see benchmarks/training_speed.py)")
+def test_the_peer_solves_our_problem():
+    """The mpcrl worker's MPC is ours: the same V(s0) and u0 at the initial θ (IPOPT's bound
+    relaxation of the slacks: ~1e-5 in V), and its episodes have our length."""
+    import numpy as np
+
+    import envs
+
+    out = training_speed.run_peer(PEER, 5, "ipopt", 1, seed=1)
+    env = envs.make_env("linear_system", **envs.rl_defaults("linear_system").q_learning.env_options)
+    obs, _ = env.reset(seed=1)
+    ours = envs.make_mpc("linear_system", N=5, solver="sqp_hpipm").solve(obs)
+    assert out["V_s0"] == pytest.approx(ours.value, abs=1e-4)
+    assert out["u0_s0"] == pytest.approx(float(ours.u0[0]), abs=1e-6)
+    assert len(out["episode_times"]) == 2 and out["episode_length"] == 100 and out["failed_steps"] == 0
+    assert not np.allclose(out["theta"]["b"], 0.0)  # one update per episode happened
