@@ -29,7 +29,8 @@ none in episodes 6-29 nor in the final evaluation; b_0 → -0.092, -0.068, -0.07
 These runs are sensitive to the solver's tolerance: the
 plant is open-loop unstable and the indicator cost is discontinuous, so residuals of 1e-8 grow to
 ~1e-4 in u within an episode and decide whether a state just at its bound (|x_0| ~ 1e-5) counts as
-a violation (100). With IPOPT (the former default, tol 1e-8), seed 1 gave 46, 49, then 0 and b_0
+a violation (100). With IPOPT (the former default, tol 1e-8; --solver ipopt still reproduces
+that run, θ within 2e-6, Q read off the V-solution included), seed 1 gives 46, 49, then 0 and b_0
 → -0.095; IPOPT at tol 1e-12 without bound relaxation, the closest to the exact QP solution,
 gives 45, 46, then 0 and b_0 → -0.099; the three θ trajectories differ by up to 7e-3. Even a
 round-off change moves them: mpc_core's compiled constraint Jacobians (the same derivatives) turned
