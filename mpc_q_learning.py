@@ -26,10 +26,9 @@ Measured with the defaults, seeds 1-5 (4-7 s each, shared 2-core machine): viola
 none in episodes 6-29 nor in the final evaluation; b_0 → -0.092, -0.068, -0.070, -0.068, -0.086
 (the disturbance mean is -0.05; the paper: b "slightly exceeds" it); episode cost 3309-4509 →
 4.9-7.7 (episode 29); f → f_0 0.002-0.003, f_1 0.004-0.005, f_2 -0.003 to -0.006.
-These runs are sensitive to the solver's tolerance: the
-plant is open-loop unstable and the indicator cost is discontinuous, so residuals of 1e-8 grow to
-~1e-4 in u within an episode and decide whether a state just at its bound (|x_0| ~ 1e-5) counts as
-a violation (100). With IPOPT (the former default, tol 1e-8; --solver ipopt still reproduces
+These runs are sensitive to the solver's tolerance: the plant is open-loop unstable and the
+indicator cost is discontinuous, so residuals of 1e-8 grow to ~1e-4 in u within an episode and
+decide whether a state just at its bound (|x_0| ~ 1e-5) counts as a violation (100). With IPOPT (the former default, tol 1e-8; --solver ipopt still reproduces
 that run, θ within 2e-6, Q read off the V-solution included), seed 1 gives 46, 49, then 0 and b_0
 → -0.095; IPOPT at tol 1e-12 without bound relaxation, the closest to the exact QP solution,
 gives 45, 46, then 0 and b_0 → -0.099; the three θ trajectories differ by up to 7e-3. Even a
