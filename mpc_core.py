@@ -49,6 +49,7 @@ HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (a
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the same point (see MPC.solve)
 # Active sets and KKT solves of the policy sensitivities (see MPC.active_set).
 AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
 POLISH_TOL = 1e-9  # primal feasibility and multiplier-sign tolerance of a polished solution (problem units)
@@ -573,6 +574,11 @@ class MPC:
         Returns a Solution. A failed solve returns success=False with u0 clipped into the
         input bounds (from the last iterate, else the warm start, else the bound midpoint);
         it never raises. Malformed input raises ValueError.
+
+        A Q-solve whose warm start is a successful V-solution with the same s, θ, p and p_stage
+        and whose action is that solution's u0 needs no solver call: the V-solution is then the
+        Q-solution (status Q_FROM_V, 0 iterations; the multiplier of u0's bound becomes that of
+        u0 = a).
         """
         s = self._parse_vector(s, self.nx, "state s")
         theta_vec, p_vec = self._parse_theta(theta), self._parse_p(p)
@@ -587,6 +593,10 @@ class MPC:
         if warm_start is not None and not isinstance(warm_start, Solution):
             raise TypeError("warm_start must be a Solution returned by MPC.solve or MPC.shift")
         P = np.concatenate([s, a, theta_vec, p_vec, self._parse_p_stage(p_stage).ravel()])
+        if kind == "Q" and warm_start is not None:
+            reused = self._q_from_v(warm_start, P)
+            if reused is not None:
+                return reused
         sol = self._solve_nlp(kind, self.solver, P, warm_start)
         if not sol.success and self.fallback and self.solver != "ipopt":
             retry = self._solve_nlp(kind, "ipopt", P, warm_start)
@@ -594,6 +604,26 @@ class MPC:
             retry.solve_time += sol.solve_time
             sol = retry
         return sol
+
+    def _q_from_v(self, sol_v: Solution, P: np.ndarray) -> Solution | None:
+        """The Q-solution at P from the V-solution `sol_v` when they are the same point (see
+        `solve`), else None."""
+        a, iu0 = P[self.nx:self.nx + self.nu], self._problems["V"].idx_u[0]
+        same_inputs = np.array_equal(np.delete(P, np.s_[self.nx:self.nx + self.nu]),
+                                     np.delete(sol_v.P, np.s_[self.nx:self.nx + self.nu]))
+        if (sol_v.kind != "V" or not sol_v.success or not same_inputs or not np.array_equal(a, sol_v.u0)
+                or np.max(np.abs(sol_v.w[iu0] - a)) > self.tol):
+            return None
+        lam_g, lam_x = self._convert_duals(sol_v, "Q")
+        Q = self._problems["Q"]
+        g = None
+        if sol_v.g is not None:
+            g = np.empty(Q.ng)
+            g[np.setdiff1d(np.arange(Q.ng), Q.idx_a)] = sol_v.g
+            g[Q.idx_a] = sol_v.w[iu0] - a
+        return Solution(success=True, status=Q_FROM_V, iterations=0, solve_time=0.0, u0=a.copy(), value=sol_v.value,
+                        x=sol_v.x, u=sol_v.u, kind="Q", w=sol_v.w, lam_g=lam_g, lam_x=lam_x, P=P,
+                        solver=sol_v.solver, g=g)
 
     def _initial_guess(self, kind: str, P: np.ndarray, warm_start: Solution | None) -> dict[str, np.ndarray]:
         prob = self._problems[kind]

@@ -19,7 +19,7 @@ after the step, L(s+, a) (cost_at_successor=True; δ then uses that L): linear_s
 RL_DEFAULTS.q_learning.env_options, overridden by --env-kwargs.
 The MPC is a QP, solved by the task's solver, sqp_hpipm (RL_DEFAULTS.q_learning.solver: one SQP
 iteration, HPIPM's Riccati recursion); without exploration Q(s, a) is read off the V-solution at s
-(q_from_v), so a step costs one V-solve and one ∇θQ (benchmarks/training_speed.py).
+(MPC.solve does it when the Q warm start is the V-solution), so a step costs one V-solve and one ∇θQ (benchmarks/training_speed.py).
 Measured with the defaults, seeds 1-5 (4-7 s each, shared 2-core machine): violating steps per episode
     seed 1: 45, 48, then 0          seed 2: 41, 27, then 0          seed 3: 41, 49, 3, then 0
     seed 4: 33, 35, 3, 4, 0, 2, then 0                              seed 5: 34, 38, then 0
@@ -104,7 +104,6 @@ import shutil
 import signal
 import sys
 import time
-import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
@@ -117,7 +116,7 @@ from tqdm import tqdm
 
 import envs
 from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
-from mpc_core import MPC, SOLVERS, Solution
+from mpc_core import MPC, Q_FROM_V, SOLVERS, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
@@ -216,7 +215,7 @@ class Timer:
     gradient: float = 0.0
     total: float = 0.0
     n_gradients: int = 0
-    q_reused: int = 0  # Q-solutions taken from the V-solution at the same s (q_from_v), no solve
+    q_reused: int = 0  # Q-solutions taken from the V-solution at the same s (MPC.solve: Q_FROM_V), no solve
     solve_times: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
 
@@ -233,57 +232,11 @@ class Timer:
         return sol
 
     def q_solve_at(self, mpc: MPC, obs: np.ndarray, action: np.ndarray, sol_v: Solution) -> Solution:
-        """Q(s, a) from the V-solution at s when a is its u0 (q_from_v), else a Q-solve warm-started from it."""
-        t0 = time.perf_counter()
-        sol = q_from_v(mpc, sol_v, action)
-        if sol is None:
-            return self.solve(mpc, "Q", obs, action=action, warm_start=sol_v)
-        self.q_solve += time.perf_counter() - t0
-        self.q_reused += 1
-        self.solve_times.append(sol.solve_time)
-        self.iterations.append(sol.iterations)
+        """Q(s, a) warm-started from the V-solution at s; when a is its u0 that is the Q-solution
+        itself and MPC.solve returns it without a solver call (status Q_FROM_V)."""
+        sol = self.solve(mpc, "Q", obs, action=action, warm_start=sol_v)
+        self.q_reused += sol.status == Q_FROM_V
         return sol
-
-
-def q_from_v(mpc: MPC, sol_v: Solution, action: np.ndarray) -> Solution | None:
-    """Q_θ(s, a) without a solve when a is the V-solution's own u0 at the current θ: the
-    V-solution at s is then the Q-solution (the same primal point and objective; the multiplier
-    of u0's bound becomes that of u0 = a, as in the V -> Q warm start), which is what a Q-solve
-    warm-started from it returns after 0 iterations. None when that does not hold (exploration
-    noise, failed V-solve, θ changed since the V-solve): then solve."""
-    iu0, rows, idx_a = _v_to_q_layout(mpc)
-    theta_in_P = mpc.transcription("V").theta_in_P
-    if (sol_v.kind != "V" or not sol_v.success or not np.array_equal(action, sol_v.u0)
-            or np.max(np.abs(sol_v.w[iu0] - action)) > mpc.tol
-            or not np.array_equal(sol_v.P[theta_in_P], mpc.theta)):
-        return None
-    ng = rows.size + idx_a.size
-    lam_g, g = np.empty(ng), None
-    lam_g[rows] = sol_v.lam_g
-    lam_g[idx_a] = sol_v.lam_x[iu0]
-    lam_x = sol_v.lam_x.copy()
-    lam_x[iu0] = 0.0
-    if sol_v.g is not None:
-        g = np.empty(ng)
-        g[rows] = sol_v.g
-        g[idx_a] = sol_v.w[iu0] - action
-    P = sol_v.P.copy()
-    P[mpc.nx:mpc.nx + mpc.nu] = action
-    return Solution(success=True, status=sol_v.status, iterations=0, solve_time=0.0, u0=np.array(action, dtype=float),
-                    value=sol_v.value, x=sol_v.x, u=sol_v.u, kind="Q", w=sol_v.w, lam_g=lam_g, lam_x=lam_x, P=P,
-                    solver=sol_v.solver, g=g)
-
-
-_LAYOUTS: "weakref.WeakKeyDictionary[MPC, tuple]" = weakref.WeakKeyDictionary()
-
-
-def _v_to_q_layout(mpc: MPC) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u0's indices in w, the Q-problem's rows that the V-problem also has, in order, the rows of
-    u0 = a), per MPC."""
-    if mpc not in _LAYOUTS:
-        V, Q = mpc.transcription("V"), mpc.transcription("Q")
-        _LAYOUTS[mpc] = (np.asarray(V.idx_u[0]), np.setdiff1d(np.arange(Q.ng), Q.idx_a), np.asarray(Q.idx_a))
-    return _LAYOUTS[mpc]
 
 
 def solve_at(mpc: MPC, task: str, obs: np.ndarray, **kwargs) -> Solution:
@@ -599,7 +552,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     training_rows, global_step, total_failures, total_skipped, total_clipped = [], 0, 0, 0, 0
     episode_costs, episode_violations = [], []
     episode_times = []  # wall time [s] of each episode of this process (the whole loop: solves, env, updates, outputs)
-    episode_splits = []  # its parts [s]: V-solves, Q-solves (or q_from_v), ∇θQ, the rest; and its steps
+    episode_splits = []  # its parts [s]: V-solves, Q-solves (or Q taken from V), ∇θQ, the rest; and its steps
     sol_v_start = None  # V-solution at the first state of the previous episode (warm start)
     n_episodes = args.total_episodes + (1 if args.final_eval else 0)
     start_episode, rows = 0, []

@@ -8,7 +8,7 @@ mean of δ ∇θQ (α = 1e-4, γ = 0.9, no exploration).
     ours   mpc_q_learning.main with the task's defaults (solver: RL_DEFAULTS.q_learning.solver,
            sqp_hpipm), in this process; its per-episode wall time (everything the loop does:
            solves, env, updates, CSV/TensorBoard/checkpoint writes), and its split into V-solves,
-           Q (q_from_v), ∇θQ and the rest (the mean over the timed episodes)
+           Q (taken from the V-solution: no solve), ∇θQ and the rest (the mean over the timed episodes)
     peer   mpcrl 1.4.1 + csnlp 1.6.8, LstdQLearningAgent with a first-order GradientDescent, the same
            MPC written with csnlp (benchmarks/_mpcrl_worker.py, a subprocess in the mpcrl venv); its
            per-episode wall time of agent.train. Solver: ipopt (csnlp's default; default here) and/or

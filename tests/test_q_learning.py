@@ -21,6 +21,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import envs  # noqa: E402
 import mpc_q_learning as ql  # noqa: E402
+from mpc_core import Q_FROM_V  # noqa: E402
 
 N_SHORT = 10  # MPC horizon of the short runs
 GAMMA = 0.9
@@ -343,36 +344,41 @@ def test_short_run_uses_the_tasks_solver_and_takes_q_from_v(short_run):
 
 
 @pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])
-def test_q_from_v_is_the_q_solution(solver):
-    """Q(s, u0*(s)) from the V-solution at s equals a cold Q-solve: value, ∇θQ, the multipliers (the
-    bound multiplier of u0 becomes that of u0 = a), also with u0 at its bound; it is a valid warm start."""
+def test_q_solve_at_the_v_solutions_u0_is_the_v_solution(solver):
+    """MPC.solve(s, action=u0*(s), warm_start=V-solution) returns the V-solution as the Q-solution
+    without a solver call; it equals a cold Q-solve: value, ∇θQ, the multipliers (the bound multiplier
+    of u0 becomes that of u0 = a), also with u0 at its bound; it is a valid warm start."""
     mpc = envs.make_mpc("linear_system", N=N_SHORT, solver=solver)
     tol = 1e-7 if solver == "ipopt" else 1e-8
     for s in ([0.5, 0.5], [0.02, 0.9], [-0.05, 0.3], [0.9, -0.8]):  # u0 = -1 (at its bound) at [0.02, 0.9]
         s = np.array(s)
         sol_v = mpc.solve(s)
-        sol_q = ql.q_from_v(mpc, sol_v, sol_v.u0)
+        sol_q = mpc.solve(s, action=sol_v.u0, warm_start=sol_v)
         cold = mpc.solve(s, action=sol_v.u0)
-        assert sol_q.kind == "Q" and sol_q.success and sol_q.iterations == 0
+        assert sol_q.kind == "Q" and sol_q.success and sol_q.iterations == 0 and sol_q.status == Q_FROM_V
+        assert cold.status != Q_FROM_V
         assert sol_q.value == pytest.approx(cold.value, abs=tol)
         np.testing.assert_allclose(mpc.value_gradient(sol_q), mpc.value_gradient(cold), atol=10 * tol)
         np.testing.assert_allclose(sol_q.lam_g, cold.lam_g, atol=10 * tol)
+        np.testing.assert_allclose(sol_q.g, cold.g, atol=10 * tol)
         np.testing.assert_allclose(sol_q.P, cold.P)
-        warm = mpc.solve(s, action=sol_v.u0, warm_start=sol_q)
-        assert warm.success and warm.value == pytest.approx(cold.value, abs=tol)
+        warm = mpc.solve(s, action=sol_v.u0 + 1e-3, warm_start=sol_q)
+        assert warm.success and warm.status != Q_FROM_V
     sol_v = mpc.solve(np.array([0.02, 0.9]))
     assert sol_v.u0 == pytest.approx(-1.0)
-    zeta = ql.q_from_v(mpc, sol_v, sol_v.u0).lam_g[mpc.transcription("Q").idx_a]
+    zeta = mpc.solve(sol_v.P[:2], action=sol_v.u0, warm_start=sol_v).lam_g[mpc.transcription("Q").idx_a]
     assert zeta == pytest.approx(sol_v.lam_x[mpc.transcription("V").idx_u[0]]) and abs(zeta[0]) > 0.01
 
 
-def test_q_from_v_declines_when_it_would_not_be_the_q_solution():
+def test_q_from_v_needs_the_same_point():
     mpc = envs.make_mpc("linear_system", N=N_SHORT, solver="sqp_hpipm")
-    sol_v = mpc.solve(np.array([0.5, 0.5]))
-    assert ql.q_from_v(mpc, sol_v, sol_v.u0 + 0.1) is None  # another action (exploration)
-    failed = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1).solve(np.array([0.5, 0.5]))
-    assert not failed.success and ql.q_from_v(mpc, failed, failed.u0) is None
+    s = np.array([0.5, 0.5])
+    sol_v = mpc.solve(s)
+    assert mpc.solve(s, action=sol_v.u0 + 0.1, warm_start=sol_v).status != Q_FROM_V  # another action
+    assert mpc.solve(s + 1e-6, action=sol_v.u0, warm_start=sol_v).status != Q_FROM_V  # another state
+    failed = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1).solve(s)
+    assert not failed.success and mpc.solve(s, action=failed.u0, warm_start=failed).status != Q_FROM_V
+    sol_q = mpc.solve(s, action=sol_v.u0, warm_start=sol_v)
+    assert mpc.solve(s, action=sol_v.u0, warm_start=sol_q).status != Q_FROM_V  # a Q-solution is not a V-solution
     mpc.theta = mpc.theta + 1e-3  # θ updated since the V-solve
-    assert ql.q_from_v(mpc, sol_v, sol_v.u0) is None
-    assert ql.q_from_v(mpc, ql.q_from_v(envs.make_mpc("linear_system", N=N_SHORT), sol_v, sol_v.u0) or sol_v,
-                       sol_v.u0) is None  # a Q-solution is not a V-solution
+    assert mpc.solve(s, action=sol_v.u0, warm_start=sol_v).status != Q_FROM_V
