@@ -26,6 +26,7 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import multiprocessing
 import random
 import signal
 import sys
@@ -34,6 +35,7 @@ from collections import defaultdict
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -44,9 +46,10 @@ from torch.utils.tensorboard import SummaryWriter
 
 import envs
 from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
-from mpc_core import MPCLayer
+from mpc_core import MPCLayer, Solution
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
+ESTIMATE_AFTER = 20  # env steps of a training phase timed before its expected duration is printed
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 TaskName = Literal[tuple(envs.TASKS)]  # any registered task (envs/__init__.py)
@@ -71,6 +74,21 @@ class Args:
     """the task (envs/); the options left at None take the task's defaults, envs/<task>.py RL_DEFAULTS"""
     env_kwargs: tuple[str, ...] = ()
     """task options key=value, given to the task's env and/or make_mpc, whichever takes them (e.g. n_mass=5 on chain_mass)"""
+    num_envs: int = 1
+    """training envs K, stepped together (gymnasium's vector API, next-step autoreset); their K
+    action solves are one batch call (MPCLayer; in parallel with --workers > 1). total_timesteps
+    and the other step counts (learning_starts, actor_starts, eval_frequency) count env
+    transitions summed over the envs, and the training makes one update (critics; the actor every
+    policy_frequency-th) per env transition, so K per vector step: the same updates per
+    transition as K = 1, so that K = 2 learns as K = 1 does from the same number of transitions
+    (CleanRL's one update per vector step would halve the updates). K > 1 saves time in
+    collecting only (batched solves, --async-envs); once the MPC actor learns, the updates cost
+    the same per transition. The step after an episode's end resets that env (its
+    (obs, next_obs) is no transition: nothing is stored or counted). Evaluations and
+    checkpoints come after the vector step that reaches their step count: with K > 1 their step
+    may exceed a multiple of eval_frequency by up to K - 1"""
+    async_envs: bool = False
+    """step the K training envs in parallel processes (gymnasium's AsyncVectorEnv) instead of in turn (SyncVectorEnv)"""
     horizon: int | None = None
     """MPC horizon N (None: the task's RL_DEFAULTS.horizon)"""
     learn: tuple[str, ...] | None = None
@@ -148,6 +166,52 @@ def with_task_defaults(args: Args) -> Args:
 def make_env(args: Args):
     env_kwargs, _ = envs.parse_options(args.env, args.env_kwargs)
     return envs.make_env(args.env, **env_kwargs)
+
+
+class ReplayableEnv(gym.Wrapper):
+    """A training env that keeps what --resume needs to rebuild it (replay_env): the env's
+    np_random state before the current episode's reset (None: the first episode, reset with the
+    seed) and the episode's actions. `replay` rebuilds it in a new run, also inside the worker
+    processes of --async-envs (vector envs give no access to their sub-envs otherwise)."""
+
+    def __init__(self, env, index: int, seed: int):
+        super().__init__(env)
+        self.index, self.seed = index, seed + index  # the vector env's reset(seed) seeds env i with seed + i
+        self.episode_rng, self.episode_actions, self.reset_at_next_step = None, [], False
+
+    def reset(self, *, seed=None, options=None):
+        self.episode_rng = None if seed is not None else self.env.unwrapped.np_random.bit_generator.state
+        self.episode_actions = []
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        if self.reset_at_next_step:  # replayed at an episode's end: the vector env's autoreset step
+            self.reset_at_next_step = False
+            obs, info = self.reset()
+            return obs, 0.0, False, False, info
+        self.episode_actions.append(np.array(action))
+        return self.env.step(action)
+
+    def replay(self, plans: list) -> np.ndarray:
+        """plans[i] = (episode_rng, episode actions, ended) of env i at the checkpoint; returns the obs."""
+        episode_rng, actions, ended = plans[self.index]
+        obs = replay_env(self.env, self.seed, episode_rng, actions)
+        self.episode_rng, self.episode_actions, self.reset_at_next_step = episode_rng, [np.array(a) for a in actions], ended
+        return obs
+
+
+def make_training_env(args: Args, index: int, in_worker: bool):
+    if in_worker:  # Ctrl-C reaches the whole process group: the main process stops the run (stop_on_signals)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return ReplayableEnv(make_env(args), index, args.seed)
+
+
+def make_envs(args: Args):
+    """The K training envs as one gymnasium vector env (next-step autoreset: the step after an
+    episode's end resets that env, its action is ignored)."""
+    fns = [lambda i=i: make_training_env(args, i, in_worker=args.async_envs) for i in range(args.num_envs)]
+    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    return vector_env(fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
 def make_mpc(args: Args):
@@ -275,54 +339,96 @@ class TargetMPCActor(nn.Module):
 
 
 class ReplayBuffer:
-    """Transitions (s, a, r, s', done) plus the MPC Solutions at s and at s' (θ of that time)."""
+    """Transitions (s, a, r, s', done) and the MPC actor's warm starts at s (for the actor update)
+    and at s' (target actor), in preallocated arrays.
+
+    A warm start keeps what MPC.solve reads of a Solution: the problem kind and the primal-dual
+    point w, lam_g, lam_x (float32: a starting point needs no more), plus u0 (float64, exact) and
+    success: until the actor starts, u0 at s' is the target action. sample() rebuilds Solutions
+    for the sampled rows only; they are warm starts, not solutions to differentiate (no P)."""
 
     ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
+    SIDES = ("sol", "next_sol")  # the warm starts at s and at s'
+    KINDS = ("V", "Q")  # the MPC problems; kind -1: no Solution (the MLP actor)
 
-    def __init__(self, buffer_size, obs_dim, action_dim):
+    def __init__(self, buffer_size, obs_dim, action_dim, mpc=None):
         self.obs = np.zeros((buffer_size, obs_dim))
         self.next_obs = np.zeros((buffer_size, obs_dim))
         self.actions = np.zeros((buffer_size, action_dim))
         self.rewards = np.zeros(buffer_size)
         self.dones = np.zeros(buffer_size)
-        self.sols = [None] * buffer_size
-        self.next_sols = [None] * buffer_size
+        self.mpc = mpc
+        problems = [] if mpc is None else [mpc.transcription(kind) for kind in self.KINDS]
+        nw, ng = max((p.nw for p in problems), default=0), max((p.ng for p in problems), default=0)
+        self.warm = {side: {"kind": np.full(buffer_size, -1, dtype=np.int8), "success": np.zeros(buffer_size, dtype=bool),
+                            "u0": np.zeros((buffer_size, action_dim)), "w": np.zeros((buffer_size, nw), dtype=np.float32),
+                            "lam_g": np.zeros((buffer_size, ng), dtype=np.float32),
+                            "lam_x": np.zeros((buffer_size, nw), dtype=np.float32)} for side in self.SIDES}
         self.buffer_size, self.pos, self.full = buffer_size, 0, False
+
+    def nbytes_per_transition(self) -> int:
+        arrays = [getattr(self, name) for name in self.ARRAYS] + [a for w in self.warm.values() for a in w.values()]
+        return sum(a.nbytes for a in arrays) // self.buffer_size
 
     def add(self, obs, next_obs, action, reward, done, sol, next_sol):
         i = self.pos
         self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
-        self.sols[i], self.next_sols[i] = sol, next_sol
+        for side, s in zip(self.SIDES, (sol, next_sol)):
+            warm = self.warm[side]
+            warm["kind"][i] = -1 if s is None else self.KINDS.index(s.kind)
+            if s is not None:
+                warm["success"][i], warm["u0"][i] = s.success, s.u0
+                for name in ("w", "lam_g", "lam_x"):
+                    value = getattr(s, name)
+                    warm[name][i, : value.size], warm[name][i, value.size :] = value, 0.0
         self.pos = (self.pos + 1) % self.buffer_size
         self.full = self.full or self.pos == 0
 
+    def solution(self, side: str, i: int) -> Solution | None:
+        """The warm start of row i (side "sol": at s, "next_sol": at s') as a Solution, or None."""
+        warm = self.warm[side]
+        if warm["kind"][i] < 0:
+            return None
+        kind = self.KINDS[warm["kind"][i]]
+        prob = self.mpc.transcription(kind)
+        w = warm["w"][i, : prob.nw].astype(np.float64)
+        return Solution(success=bool(warm["success"][i]), status="warm start (replay buffer)", iterations=0,
+                        solve_time=0.0, u0=warm["u0"][i].copy(), value=float("nan"), x=w[prob.idx_x], u=w[prob.idx_u],
+                        kind=kind, w=w, lam_g=warm["lam_g"][i, : prob.ng].astype(np.float64),
+                        lam_x=warm["lam_x"][i, : prob.nw].astype(np.float64), P=np.zeros(0), solver=self.mpc.solver)
+
     def state_dict(self) -> dict:
-        arrays = {name: torch.as_tensor(getattr(self, name)) for name in self.ARRAYS}
-        return {**arrays, "solutions": pack_solutions(self.sols + self.next_sols), "pos": self.pos, "full": self.full}
+        """The filled rows as tensors (torch.load(weights_only=True) reads them back)."""
+        n = self.buffer_size if self.full else self.pos
+        arrays = {name: torch.as_tensor(getattr(self, name)[:n]) for name in self.ARRAYS}
+        warm = {side: {name: torch.as_tensor(a[:n]) for name, a in w.items()} for side, w in self.warm.items()}
+        return {**arrays, "warm_starts": warm, "pos": self.pos, "full": self.full}
 
     def load_state_dict(self, state: dict):
+        n = state["obs"].shape[0]
         for name in self.ARRAYS:
-            setattr(self, name, state[name].numpy().copy())
-        sols = unpack_solutions(state["solutions"])
-        self.sols, self.next_sols = sols[: self.buffer_size], sols[self.buffer_size :]
+            getattr(self, name)[:n] = state[name].numpy()
+        for side, w in self.warm.items():
+            for name, a in w.items():
+                a[:n] = state["warm_starts"][side][name].numpy()
         self.pos, self.full = state["pos"], state["full"]
 
     def sample(self, batch_size, rng):
         idx = rng.integers(0, self.buffer_size if self.full else self.pos, size=batch_size)
         tensors = (torch.as_tensor(x[idx], dtype=torch.float32) for x in (self.obs, self.actions, self.next_obs, self.rewards, self.dones))
-        return (*tensors, [self.sols[i] for i in idx], [self.next_sols[i] for i in idx])
+        return (*tensors, *([self.solution(side, i) for i in idx] for side in self.SIDES))
 
 
-def replay_env(env, args: Args, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
+def replay_env(env, seed: int, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
     """Brings a new training env to the checkpoint's state: the reset of the current episode (with
     the seed if it is the first, else from the env's np_random state saved before that reset) and
     the episode's actions so far; the envs are deterministic given np_random. Returns the obs."""
-    obs, _ = env.reset(seed=args.seed)
+    obs, _ = env.reset(seed=seed)
     if episode_rng is not None:
         env.unwrapped.np_random.bit_generator.state = episode_rng
         obs, _ = env.reset()
     for action in episode_actions:
-        obs, *_ = env.step(action.numpy())
+        obs, *_ = env.step(np.asarray(action))
     return obs
 
 
@@ -424,7 +530,7 @@ def load_checkpoint(run_dir: str) -> dict:
     if not os.path.isdir(run_dir):
         raise SystemExit(f"error: --resume {run_dir}: no such run folder")
     checkpoint = load_model(os.path.join(run_dir, "checkpoint.cleanrl_model"), "--resume")
-    if not isinstance(checkpoint.get("resume"), dict):
+    if not isinstance(checkpoint.get("resume"), dict) or "autoreset" not in checkpoint["resume"]:
         raise SystemExit(f"error: --resume {run_dir}: its checkpoint has no training state (written by an older version)")
     return checkpoint
 
@@ -454,6 +560,7 @@ def validate(args: Args):
         ("--mpc-tol", args.mpc_tol > 0, "> 0"),
         ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
         ("--workers", args.workers >= 1, "≥ 1"),
+        ("--num-envs", args.num_envs >= 1, "≥ 1"),
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
         ("--learning-rate", args.learning_rate > 0, "> 0"),
         ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
@@ -494,9 +601,73 @@ def validate(args: Args):
               f"updated, the run evaluates its initial policy", file=sys.stderr)
 
 
+class PhaseProgress:
+    """The training's progress, one tqdm bar per phase: their costs per step differ 10-100x (up to
+    learning_starts the action solve; then a critic update too; after actor_starts also the batch
+    solves and policy gradients of the actor updates), so that one bar's rate and ETA would
+    mislead. The first ESTIMATE_AFTER steps of a phase give its expected duration, printed, and
+    for the MPC actor's phase a first estimate from the warm-up's solve times (`predict`)."""
+
+    def __init__(self, run_name: str, phases: list[tuple[str, int, int]], predict=None):
+        self.run_name, self.phases, self.predict = run_name, [p for p in phases if p[2] > p[1]], predict
+        self.bar, self.phase, self.last = None, None, time.perf_counter()
+        self.seconds, self.steps = defaultdict(float), defaultdict(int)  # per phase, in this process
+        tqdm.tqdm.write(f"{run_name}: phases " + ", ".join(f"{name} (steps {lo}-{hi - 1})" for name, lo, hi in self.phases))
+
+    def update(self, step: int):
+        """Env step `step` (0-based) is done."""
+        now, phase = time.perf_counter(), next(p for p in self.phases if p[1] <= step < p[2])
+        name, lo, hi = phase
+        if phase != self.phase:
+            if self.bar is not None:
+                self.bar.close()
+            self.phase = phase
+            self.bar = tqdm.tqdm(total=hi - lo, initial=step - lo, desc=f"{self.run_name} {name}", unit="step",
+                                 mininterval=2.0, miniters=1, postfix=getattr(self, "postfix", None))
+        self.seconds[name] += now - self.last
+        self.steps[name] += 1
+        self.last = now
+        self.bar.update(1)
+        if self.steps[name] == ESTIMATE_AFTER and step + 1 < hi:
+            per_step = self.seconds[name] / self.steps[name]
+            lines = [f"{name}: {1e3 * per_step:.1f} ms per step over its first {ESTIMATE_AFTER}, "
+                     f"about {tqdm.tqdm.format_interval((hi - step - 1) * per_step)} for its {hi - step - 1} more steps"]
+            following = self.phases[self.phases.index(phase) + 1:]
+            if self.predict is not None and following and following[-1][0] == "MPC actor updates":
+                actor_name, actor_lo, actor_hi = following[-1]
+                actor_per_step = per_step + self.predict()
+                lines.append(f"{actor_name}: about {tqdm.tqdm.format_interval((actor_hi - actor_lo) * actor_per_step)} "
+                             f"({1e3 * actor_per_step:.0f} ms per step, estimated from the action solves)")
+            for line in lines:
+                tqdm.tqdm.write(f"{self.run_name}: {line}")
+
+    def set_postfix(self, **values):
+        self.postfix = values
+        if self.bar is not None:
+            self.bar.set_postfix(**values)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def training_phases(args: Args, actor_starts: int, is_mpc: bool) -> list[tuple[str, int, int]]:
+    """(name, first step, last step + 1): the updates start at steps > learning_starts, the actor's
+    at steps > actor_starts (the MLP actor's at learning_starts)."""
+    end = max(args.total_timesteps, 1)
+    learning, acting = min(args.learning_starts + 1, end), min(actor_starts + 1, end)
+    return [("collecting" if is_mpc else "random actions", 0, learning), ("critic warm-up", learning, acting),
+            ("MPC actor updates" if is_mpc else "actor updates", acting, end)]
+
+
+def any_multiple(step: int, n: int, every: int) -> bool:
+    """True if one of the steps step, ..., step + n - 1 is a multiple of `every`."""
+    return (step + n - 1) // every * every >= step
+
+
 def main(args: Args, stop_after: int | None = None):
     """Trains (or --eval-model evaluates, --resume continues a run). stop_after: a test hook, the
-    run stops after this many env steps as on SIGINT."""
+    run stops after this many env steps (or the vector step that reaches them) as on SIGINT."""
     validate(args)  # before anything is created
     if args.eval_model is not None:
         return evaluate_saved_model(args)
@@ -515,15 +686,16 @@ def main(args: Args, stop_after: int | None = None):
 
     # env setup
     try:
-        env, eval_env = make_env(args), make_env(args)
+        train_envs, eval_env = make_envs(args), make_env(args)
     except ValueError as e:  # a task option that the env rejects
         raise SystemExit(f"error: --env-kwargs: {e}") from None
-    env.action_space.seed(args.seed)
-    action_low, action_high = env.action_space.low, env.action_space.high
+    K = args.num_envs
+    train_envs.action_space.seed(args.seed)
+    action_low, action_high = eval_env.action_space.low, eval_env.action_space.high
     action_scale = torch.as_tensor((action_high - action_low) / 2.0, dtype=torch.float32)
 
     try:
-        actor, target_actor = build_actor(args, env)
+        actor, target_actor = build_actor(args, eval_env)
     except ValueError as e:  # --learn or --theta-bounds names that the MPC does not have
         raise SystemExit(f"error: {e}" if str(e).startswith("--") else f"error: --learn: {e}") from None
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -540,36 +712,37 @@ def main(args: Args, stop_after: int | None = None):
     mpc = actor.layer.mpc if is_mpc else None
     # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts
     actor_starts = max(args.actor_starts, args.learning_starts) if is_mpc else args.learning_starts
-    qf1 = QNetwork(env)
-    qf2 = QNetwork(env)
-    qf1_target = QNetwork(env)
-    qf2_target = QNetwork(env)
+    qf1 = QNetwork(eval_env)
+    qf2 = QNetwork(eval_env)
+    qf1_target = QNetwork(eval_env)
+    qf2_target = QNetwork(eval_env)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
     q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
     actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=args.theta_lr if is_mpc else args.learning_rate)
 
-    rb = ReplayBuffer(min(args.buffer_size, max(args.total_timesteps, 1)), env.observation_space.shape[0], env.action_space.shape[0])
+    rb = ReplayBuffer(min(args.buffer_size, max(args.total_timesteps, 1)), eval_env.observation_space.shape[0],
+                      eval_env.action_space.shape[0], mpc)
     timers = defaultdict(float)  # seconds per phase, summed over the run
     solves = failures = 0
     degenerate = degenerate_interval = policy_gradients = 0  # degenerate policy gradients (MPCLayer.n_degenerate)
     networks = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target}
     optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
-    episode_rng, episode_actions = None, []  # the env's np_random before the episode's reset, its actions
 
     def training_state() -> dict:
-        """Everything the next step reads (the checkpoints are written at the end of a step)."""
+        """Everything the next step reads (the checkpoints are written at the end of a vector step)."""
         return {
             "networks": {name: net.state_dict() for name, net in networks.items()},
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-            "rng": rng_states(rng, env), "replay_buffer": rb.state_dict(), "obs": torch.as_tensor(obs),
-            "episode_rng": episode_rng, "episode_actions": [torch.as_tensor(a) for a in episode_actions],
-            "warm_start": pack_solutions([warm_start]), "pending": None if pending is None else
-            {"transition": [torch.as_tensor(np.asarray(x)) for x in pending[:5]], "sol": pack_solutions([pending[5]])},
+            "rng": rng_states(rng, train_envs), "replay_buffer": rb.state_dict(), "obs": torch.as_tensor(obs),
+            "autoreset": torch.as_tensor(autoreset), "episode_rng": list(train_envs.get_attr("episode_rng")),
+            "episode_actions": [[torch.as_tensor(a) for a in actions] for actions in train_envs.get_attr("episode_actions")],
+            "warm_starts": pack_solutions(warm_starts), "pending": [None if p is None else
+            {"transition": [torch.as_tensor(np.asarray(x)) for x in p[:5]], "sol": pack_solutions([p[5]])} for p in pending],
             "timers": dict(timers), "solves": solves, "failures": failures, "degenerate": degenerate,
             "degenerate_interval": degenerate_interval, "policy_gradients": policy_gradients,
-            "evaluations": evaluations, "episode_returns": episode_returns, "episodic_return": float(episodic_return),
-            "episodic_length": episodic_length, "actor_loss": actor_loss.item(), "wall_time": time.time() - start_time,
+            "evaluations": evaluations, "episode_returns": episode_returns, "episodic_return": episodic_return.tolist(),
+            "episodic_length": episodic_length.tolist(), "actor_loss": actor_loss.item(), "wall_time": time.time() - start_time,
         }
 
     if checkpoint is None:
@@ -580,8 +753,10 @@ def main(args: Args, stop_after: int | None = None):
         start_time = time.time()
 
         # TRY NOT TO MODIFY: start the game
-        obs, _ = env.reset(seed=args.seed)
-        warm_start, pending, episodic_return, episodic_length, episode_returns = None, None, 0.0, 0, []
+        obs, _ = train_envs.reset(seed=args.seed)
+        warm_starts, pending, episode_returns = [None] * K, [None] * K, []  # per env: the MPC's, the transition waiting for it
+        autoreset = np.zeros(K, dtype=bool)  # these envs reset at the next step (their episode ended)
+        episodic_return, episodic_length = np.zeros(K), np.zeros(K, dtype=int)
         actor_loss = torch.zeros(())
     else:  # --resume: the state at the end of step start_step - 1
         state = checkpoint["resume"]
@@ -590,19 +765,23 @@ def main(args: Args, stop_after: int | None = None):
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         rb.load_state_dict(state["replay_buffer"])
-        episode_rng, episode_actions = state["episode_rng"], [a.numpy() for a in state["episode_actions"]]
-        obs = replay_env(env, args, episode_rng, state["episode_actions"])
+        train_envs.reset(seed=args.seed)
+        autoreset = state["autoreset"].numpy().copy()
+        plans = [(episode_rng, [a.numpy() for a in actions], bool(ended))
+                 for episode_rng, actions, ended in zip(state["episode_rng"], state["episode_actions"], autoreset)]
+        obs = np.stack(train_envs.call("replay", plans))
         if not np.array_equal(obs, state["obs"].numpy()):
-            raise SystemExit(f"error: --resume {run_dir}: the env did not replay to the checkpoint's state")
-        set_rng_states(state["rng"], rng, env)
-        (warm_start,) = unpack_solutions(state["warm_start"])
-        pending = None if state["pending"] is None else \
-            (*(x.numpy() for x in state["pending"]["transition"]), *unpack_solutions(state["pending"]["sol"]))
+            raise SystemExit(f"error: --resume {run_dir}: the envs did not replay to the checkpoint's state")
+        set_rng_states(state["rng"], rng, train_envs)
+        warm_starts = unpack_solutions(state["warm_starts"])
+        pending = [None if p is None else (*(x.numpy() for x in p["transition"]), *unpack_solutions(p["sol"]))
+                   for p in state["pending"]]
         timers.update(state["timers"])
         solves, failures, degenerate = state["solves"], state["failures"], state["degenerate"]
         degenerate_interval, policy_gradients = state["degenerate_interval"], state["policy_gradients"]
         evaluations = [tuple(e) for e in state["evaluations"]]
-        episode_returns, episodic_return, episodic_length = state["episode_returns"], state["episodic_return"], state["episodic_length"]
+        episode_returns = state["episode_returns"]
+        episodic_return, episodic_length = np.array(state["episodic_return"]), np.array(state["episodic_length"])
         actor_loss, start_time = torch.tensor(state["actor_loss"]), time.time() - state["wall_time"]
         _, eval_return, eval_violation = evaluations[-1]
         if evaluations[-1][0] == start_step:  # logged before the checkpoint, purged with the events ≥ start_step
@@ -613,177 +792,197 @@ def main(args: Args, stop_after: int | None = None):
     # the checkpoint (θ, networks; --eval-model reads it) and evaluations.csv are rewritten at every
     # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
     checkpoint_path, evaluations_path = f"{run_dir}/checkpoint.cleanrl_model", f"{run_dir}/evaluations.csv"
-    stop, steps_done = stop_on_signals(), start_step
-    progress = tqdm.trange(start_step, args.total_timesteps, desc=run_name, mininterval=2.0, miniters=1)
-    for global_step in progress:
-        # ALGO LOGIC: put action logic here
+    stop, global_step = stop_on_signals(), start_step
+
+    def predict_actor_step() -> float:  # seconds an MPC actor update adds per step: its batch solves
+        return args.batch_size * (1 + 1 / args.policy_frequency) * timers["action_solve"] / max(solves, 1)
+
+    progress = PhaseProgress(run_name, training_phases(args, actor_starts, is_mpc), predict_actor_step if is_mpc else None)
+    progress.set_postfix(eval=f"{eval_return:.4g}")
+    midpoint = (action_low + action_high) / 2.0  # the action of the envs that reset (ignored)
+    while global_step < args.total_timesteps:
+        # ALGO LOGIC: put action logic here. The envs that reset at this step take no action; the
+        # others' actions are one batch solve (at the last step only as many as total_timesteps needs)
         t0 = time.perf_counter()
-        sol = None
-        if global_step < args.learning_starts and not is_mpc:
-            actions = env.action_space.sample()
-        else:
+        acting = np.flatnonzero(~autoreset)[: args.total_timesteps - global_step]
+        actions, sols = np.tile(midpoint, (K, 1)), [None] * K
+        if acting.size and global_step < args.learning_starts and not is_mpc:
+            actions[acting] = train_envs.action_space.sample()[acting]
+        elif acting.size:
             with torch.no_grad():
-                actions = actor(torch.as_tensor(obs[None]), warm_starts=[warm_start])[0]
-                actions += torch.normal(0, action_scale * args.exploration_noise)
-                actions = actions.numpy().clip(action_low, action_high)
+                batch = actor(torch.as_tensor(obs[acting]), warm_starts=[warm_starts[i] for i in acting])
+                batch += torch.normal(0, (action_scale * args.exploration_noise).expand(acting.size, -1))
+                actions[acting] = batch.numpy().clip(action_low, action_high)
             if is_mpc:
-                sol = actor.layer.last_solutions[0]
-                solves, failures = solves + 1, failures + (not sol.success)
-                if pending is not None:  # obs is the pending transition's s'
-                    rb.add(*pending, sol)
-                    pending = None
-                if global_step % LOG_EVERY == 0:
-                    writer.add_scalar("mpc/solve_time", sol.solve_time, global_step)
-                    writer.add_scalar("mpc/iterations", sol.iterations, global_step)
+                for i, sol in zip(acting, actor.layer.last_solutions):
+                    sols[i] = sol
+                    solves, failures = solves + 1, failures + (not sol.success)
+                    if pending[i] is not None:  # obs[i] is the pending transition's s'
+                        rb.add(*pending[i], sol)
+                        pending[i] = None
+                if any_multiple(global_step, acting.size, LOG_EVERY):
+                    writer.add_scalar("mpc/solve_time", sols[acting[0]].solve_time, global_step)
+                    writer.add_scalar("mpc/iterations", sols[acting[0]].iterations, global_step)
         t1 = time.perf_counter()
         timers["action_solve"] += t1 - t0
 
         # TRY NOT TO MODIFY: execute the game and log data.
-        next_obs, reward, termination, truncation, info = env.step(actions)
-        episode_actions.append(actions)
+        next_obs, rewards, terminations, truncations, infos = train_envs.step(actions)
         timers["env_step"] += time.perf_counter() - t1
-        episodic_return += reward
-        episodic_length += 1
 
         # TRY NOT TO MODIFY: save data to replay buffer; the Solution at s warm-starts the actor
         # update on s, the one at s' the target actor. The MPC solves at s' in the next step (so
-        # the transition waits as `pending`), or here if the episode ends.
-        transition = (obs, next_obs, actions, args.reward_scale * reward, float(termination), sol)
-        warm_start = mpc.shift(sol) if sol is not None else None
-        if sol is None:
-            rb.add(*transition, None)
-        elif termination or truncation:
+        # the transition waits as `pending`), or here if the episode ends (one batch solve). The
+        # envs that reset at this step made no transition (obs: an episode's last, next_obs: the
+        # next episode's first): nothing is stored for them.
+        ended = [i for i in acting if terminations[i] or truncations[i]]
+        for i in acting:
+            warm_starts[i] = mpc.shift(sols[i]) if sols[i] is not None else None
+        final_sols = {}
+        if is_mpc and ended:
             t0 = time.perf_counter()
             with torch.no_grad():
-                actor(torch.as_tensor(next_obs[None]), warm_starts=[warm_start])
-            rb.add(*transition, actor.layer.last_solutions[0])
-            solves, failures = solves + 1, failures + (not actor.layer.last_solutions[0].success)
+                actor(torch.as_tensor(next_obs[ended]), warm_starts=[warm_starts[i] for i in ended])
+            final_sols = dict(zip(ended, actor.layer.last_solutions))
+            solves, failures = solves + len(ended), failures + sum(not sol.success for sol in final_sols.values())
             timers["action_solve"] += time.perf_counter() - t0
-        else:
-            pending = transition
+        for j, i in enumerate(acting):
+            transition = (obs[i], next_obs[i], actions[i], args.reward_scale * rewards[i], float(terminations[i]), sols[i])
+            if sols[i] is None:
+                rb.add(*transition, None)
+            elif i in final_sols:
+                rb.add(*transition, final_sols[i])
+            else:
+                pending[i] = transition
+            episodic_return[i] += rewards[i]
+            episodic_length[i] += 1
+            if terminations[i] or truncations[i]:
+                writer.add_scalar("charts/episodic_return", episodic_return[i], global_step + j)
+                writer.add_scalar("charts/episodic_length", episodic_length[i], global_step + j)
+                episode_returns.append(float(episodic_return[i]))
+                progress.set_postfix(ret=f"{episodic_return[i]:.4g}", eval=f"{eval_return:.4g}")
+                warm_starts[i], episodic_return[i], episodic_length[i] = None, 0.0, 0
 
-        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
-        obs = next_obs
-        if termination or truncation:
-            writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-            writer.add_scalar("charts/episodic_length", episodic_length, global_step)
-            episode_returns.append(episodic_return)
-            progress.set_postfix(ret=f"{episodic_return:.4g}", eval=f"{eval_return:.4g}")
-            episode_rng, episode_actions = env.unwrapped.np_random.bit_generator.state, []
-            obs, _ = env.reset()
-            warm_start, episodic_return, episodic_length = None, 0.0, 0
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook (the ended envs reset at the next step)
+        obs, autoreset = next_obs, terminations | truncations
 
-        # ALGO LOGIC: training.
-        if global_step == args.learning_starts and rb.pos > 0:
-            inputs = np.concatenate([rb.obs[: rb.pos], rb.actions[: rb.pos]], axis=1)
-            for qf in (qf1, qf2, qf1_target, qf2_target):
-                qf.input_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
-                qf.input_std.copy_(torch.as_tensor(inputs.std(axis=0)).clamp(min=INPUT_STD_MIN))
-        if global_step > args.learning_starts:
-            t0 = time.perf_counter()
-            data_obs, data_actions, data_next_obs, data_rewards, data_dones, data_sols, data_next_sols = rb.sample(args.batch_size, rng)
-            with torch.no_grad():
-                clipped_noise = (torch.randn_like(data_actions) * args.target_policy_noise).clamp(
-                    -args.noise_clip, args.noise_clip
-                ) * action_scale
-                if is_mpc and global_step <= actor_starts:
-                    # until the actor starts θ' = θ = θ0, so π_θ'(s') is the action already solved at s'
-                    next_actions = torch.as_tensor(np.stack([sol.u0 for sol in data_next_sols]), dtype=torch.float32)
-                    valid_targets = torch.tensor([sol.success for sol in data_next_sols])
-                else:
-                    next_actions = target_actor(data_next_obs, warm_starts=data_next_sols)
-                    valid_targets = target_actor.last_success
-                next_state_actions = (next_actions + clipped_noise).clamp(
-                    torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
-                )
-                qf1_next_target = qf1_target(data_next_obs, next_state_actions)
-                qf2_next_target = qf2_target(data_next_obs, next_state_actions)
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
-                next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
-            t1 = time.perf_counter()
-            timers["critic_target_solve"] += t1 - t0
-            if is_mpc and global_step > actor_starts:
-                solves, failures = solves + args.batch_size, failures + int((~valid_targets).sum())
-
-            # targets whose MPC solve failed are masked out of the critic loss
-            qf1_a_values = qf1(data_obs, data_actions).view(-1)
-            qf2_a_values = qf2(data_obs, data_actions).view(-1)
-            qf1_loss = masked_mean((qf1_a_values - next_q_value) ** 2, valid_targets)
-            qf2_loss = masked_mean((qf2_a_values - next_q_value) ** 2, valid_targets)
-            qf_loss = qf1_loss + qf2_loss
-
-            # optimize the model
-            q_optimizer.zero_grad()
-            qf_loss.backward()
-            q_optimizer.step()
-            timers["critic_update"] += time.perf_counter() - t1
-
-            if global_step % args.policy_frequency == 0:
-                if global_step > actor_starts:
-                    t0 = time.perf_counter()
-                    actor_actions = actor(data_obs, warm_starts=data_sols)
-                    valid = actor.last_success
-                    t1 = time.perf_counter()
-                    # samples whose MPC solve failed are masked out of the actor loss
-                    actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-                    if is_mpc:
-                        actor.project()
-                        solves, failures = solves + args.batch_size, failures + int((~valid).sum())
-                        degenerate_interval += actor.layer.n_degenerate
-                        degenerate += actor.layer.n_degenerate
-                        policy_gradients += args.batch_size
-                    t2 = time.perf_counter()
-                    timers["actor_solve"] += t1 - t0
-                    timers["actor_backward"] += t2 - t1
-                    timers["actor_updates"] += 1
-
-                # update the target networks at CleanRL's cadence from learning_starts: the critic
-                # targets also during the MPC actor's warm-up, the target actor once the actor moves
-                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                if global_step > actor_starts:
-                    if is_mpc:
-                        target_actor.polyak_update(actor, args.tau)
+        # ALGO LOGIC: training, one update per env transition (see Args.num_envs)
+        evaluate_now = False
+        for _ in acting:
+            if global_step == args.learning_starts and rb.pos > 0:
+                inputs = np.concatenate([rb.obs[: rb.pos], rb.actions[: rb.pos]], axis=1)
+                for qf in (qf1, qf2, qf1_target, qf2_target):
+                    qf.input_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
+                    qf.input_std.copy_(torch.as_tensor(inputs.std(axis=0)).clamp(min=INPUT_STD_MIN))
+            if global_step > args.learning_starts:
+                t0 = time.perf_counter()
+                data_obs, data_actions, data_next_obs, data_rewards, data_dones, data_sols, data_next_sols = rb.sample(args.batch_size, rng)
+                with torch.no_grad():
+                    clipped_noise = (torch.randn_like(data_actions) * args.target_policy_noise).clamp(
+                        -args.noise_clip, args.noise_clip
+                    ) * action_scale
+                    if is_mpc and global_step <= actor_starts:
+                        # until the actor starts θ' = θ = θ0, so π_θ'(s') is the action already solved at s'
+                        next_actions = torch.as_tensor(np.stack([sol.u0 for sol in data_next_sols]), dtype=torch.float32)
+                        valid_targets = torch.tensor([sol.success for sol in data_next_sols])
                     else:
-                        for param, target_param in zip(actor.parameters(), target_actor.parameters()):
-                            target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                        next_actions = target_actor(data_next_obs, warm_starts=data_next_sols)
+                        valid_targets = target_actor.last_success
+                    next_state_actions = (next_actions + clipped_noise).clamp(
+                        torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
+                    )
+                    qf1_next_target = qf1_target(data_next_obs, next_state_actions)
+                    qf2_next_target = qf2_target(data_next_obs, next_state_actions)
+                    min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+                    next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
+                t1 = time.perf_counter()
+                timers["critic_target_solve"] += t1 - t0
+                if is_mpc and global_step > actor_starts:
+                    solves, failures = solves + args.batch_size, failures + int((~valid_targets).sum())
 
-            if global_step % LOG_EVERY == 0:
-                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
-                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
-                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
-                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
-                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
-                writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
-                if is_mpc:
-                    writer.add_scalar("mpc/failures", failures, global_step)
-                    # degenerate policy gradients (singular/ill-conditioned KKT) since the last log
-                    writer.add_scalar("mpc/degenerate_gradients", degenerate_interval, global_step)
-                    degenerate_interval = 0
-                    writer.add_scalar("mpc/failure_rate", failures / max(solves, 1), global_step)
-                    writer.add_scalar("mpc/sensitivity_time", actor.layer.last_sensitivity_time, global_step)
-                    writer.add_scalar("mpc/batch_solve_time", timers["actor_solve"] / max(timers["actor_updates"], 1), global_step)
-                    for name, value in theta_by_name(actor).items():
-                        writer.add_scalar(f"theta/{name}", value, global_step)
+                # targets whose MPC solve failed are masked out of the critic loss
+                qf1_a_values = qf1(data_obs, data_actions).view(-1)
+                qf2_a_values = qf2(data_obs, data_actions).view(-1)
+                qf1_loss = masked_mean((qf1_a_values - next_q_value) ** 2, valid_targets)
+                qf2_loss = masked_mean((qf2_a_values - next_q_value) ** 2, valid_targets)
+                qf_loss = qf1_loss + qf2_loss
 
-        if (global_step + 1) % args.eval_frequency == 0 or global_step + 1 == args.total_timesteps:
+                # optimize the model
+                q_optimizer.zero_grad()
+                qf_loss.backward()
+                q_optimizer.step()
+                timers["critic_update"] += time.perf_counter() - t1
+
+                if global_step % args.policy_frequency == 0:
+                    if global_step > actor_starts:
+                        t0 = time.perf_counter()
+                        actor_actions = actor(data_obs, warm_starts=data_sols)
+                        valid = actor.last_success
+                        t1 = time.perf_counter()
+                        # samples whose MPC solve failed are masked out of the actor loss
+                        actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
+                        actor_optimizer.zero_grad()
+                        actor_loss.backward()
+                        actor_optimizer.step()
+                        if is_mpc:
+                            actor.project()
+                            solves, failures = solves + args.batch_size, failures + int((~valid).sum())
+                            degenerate_interval += actor.layer.n_degenerate
+                            degenerate += actor.layer.n_degenerate
+                            policy_gradients += args.batch_size
+                        t2 = time.perf_counter()
+                        timers["actor_solve"] += t1 - t0
+                        timers["actor_backward"] += t2 - t1
+                        timers["actor_updates"] += 1
+
+                    # update the target networks at CleanRL's cadence from learning_starts: the critic
+                    # targets also during the MPC actor's warm-up, the target actor once the actor moves
+                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                        target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                        target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                    if global_step > actor_starts:
+                        if is_mpc:
+                            target_actor.polyak_update(actor, args.tau)
+                        else:
+                            for param, target_param in zip(actor.parameters(), target_actor.parameters()):
+                                target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+
+                if global_step % LOG_EVERY == 0:
+                    writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                    writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                    writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                    writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
+                    writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
+                    writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                    writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+                    if is_mpc:
+                        writer.add_scalar("mpc/failures", failures, global_step)
+                        # degenerate policy gradients (singular/ill-conditioned KKT) since the last log
+                        writer.add_scalar("mpc/degenerate_gradients", degenerate_interval, global_step)
+                        degenerate_interval = 0
+                        writer.add_scalar("mpc/failure_rate", failures / max(solves, 1), global_step)
+                        writer.add_scalar("mpc/sensitivity_time", actor.layer.last_sensitivity_time, global_step)
+                        writer.add_scalar("mpc/batch_solve_time", timers["actor_solve"] / max(timers["actor_updates"], 1), global_step)
+                        for name, value in theta_by_name(actor).items():
+                            writer.add_scalar(f"theta/{name}", value, global_step)
+            evaluate_now |= (global_step + 1) % args.eval_frequency == 0 or global_step + 1 == args.total_timesteps
+            global_step += 1
+            progress.update(global_step - 1)
+
+        if evaluate_now:
             t0 = time.perf_counter()
             eval_return, eval_violation = evaluate(actor, eval_env, args)
             timers["evaluation"] += time.perf_counter() - t0
-            writer.add_scalar("eval/episodic_return", eval_return, global_step + 1)
-            writer.add_scalar("eval/constraint_violation", eval_violation, global_step + 1)
-            evaluations.append((global_step + 1, eval_return, eval_violation))
-            save_model(checkpoint_path, args, actor, step=global_step + 1, resume=training_state(), qf1=qf1, qf2=qf2)
+            writer.add_scalar("eval/episodic_return", eval_return, global_step)
+            writer.add_scalar("eval/constraint_violation", eval_violation, global_step)
+            evaluations.append((global_step, eval_return, eval_violation))
+            save_model(checkpoint_path, args, actor, step=global_step, resume=training_state(), qf1=qf1, qf2=qf2)
             write_evaluations(evaluations_path, evaluations)
-        steps_done = global_step + 1
-        if stop.is_set() or steps_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
+            progress.set_postfix(eval=f"{eval_return:.4g}")
+        if stop.is_set() or (stop_after is not None and global_step >= stop_after):  # SIGINT/SIGTERM (or the test hook)
             break
+    steps_done = global_step
     progress.close()
     for sig, handler in getattr(stop, "previous", {}).items():
         signal.signal(sig, handler)
@@ -793,6 +992,7 @@ def main(args: Args, stop_after: int | None = None):
     outputs = {"run folder (TensorBoard events)": run_dir}  # everything this run wrote
     outputs["checkpoint (θ, networks)"] = checkpoint_path
     save_model(checkpoint_path, args, actor, step=steps_done, resume=training_state(), qf1=qf1, qf2=qf2)
+    train_envs.close()
     if args.save_model:
         outputs["model"] = f"{run_dir}/{args.exp_name}.cleanrl_model"
         save_model(outputs["model"], args, actor, qf1=qf1, qf2=qf2)
@@ -825,7 +1025,8 @@ def main(args: Args, stop_after: int | None = None):
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,
         "degenerate_gradients": degenerate, "policy_gradients": policy_gradients,
-        "ms_per_step": per_step_ms, "theta": theta_by_name(actor),
+        "ms_per_step": per_step_ms, "phase_seconds": dict(progress.seconds), "phase_steps": dict(progress.steps),
+        "buffer_bytes_per_transition": rb.nbytes_per_transition(), "theta": theta_by_name(actor),
         "theta_initial": dict(zip(mpc.theta_names, mpc.theta.tolist())) if mpc is not None else {},
     }
 

@@ -148,7 +148,7 @@ def test_replay_restores_every_task_env(task):
         obs, *_ = env.step(action)
         episode_actions.append(torch.as_tensor(action))
     replayed = envs.make_env(task)
-    np.testing.assert_array_equal(mpc_td3.replay_env(replayed, args, episode_rng, episode_actions), obs)
+    np.testing.assert_array_equal(mpc_td3.replay_env(replayed, args.seed, episode_rng, episode_actions), obs)
     for _ in range(3):
         action = env.action_space.sample()
         np.testing.assert_array_equal(replayed.step(action)[0], env.step(action)[0])
