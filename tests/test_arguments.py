@@ -31,6 +31,7 @@ TD3_DDPG_BAD = [
     (["--eval-episodes", "0"], "--eval-episodes must be ≥ 1"),
     (["--learning-starts", "-1"], "--learning-starts must be ≥ 0"),
     (["--exploration-noise", "-0.1"], "--exploration-noise must be ≥ 0"),
+    (["--num-envs", "0"], "--num-envs must be ≥ 1, got 0"),
     (["--theta-bounds", "l=0.06,0.02"], "--theta-bounds 'l=0.06,0.02' must read name=lo,hi with lo ≤ hi"),
 ]
 Q_LEARNING_BAD = [

@@ -1,0 +1,142 @@
+"""--num-envs K (mpc_td3.py, mpc_ddpg.py on gymnasium vector envs) and the compact replay buffer:
+the step after an episode's end (next-step autoreset) stores and counts nothing, K = 2 trains end
+to end (sync and async envs give the same run) and resumes as the uninterrupted run, also from a
+checkpoint written when the episodes had just ended; the buffer's warm starts, rebuilt from its
+arrays, start the MPC as the Solutions did, and survive a weights_only checkpoint."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+import mpc_ddpg
+import mpc_td3
+from test_resume import same_run
+from test_td3_ddpg import TINY
+
+# 7-step episodes of linear_system (s0 = [0.5, 0.5] always): many episode ends in a short run
+SHORT = dict(env="linear_system", env_kwargs=("max_steps=7",), seed=3, total_timesteps=60, learning_starts=20,
+             actor_starts=40, batch_size=4, horizon=5, eval_episodes=1, eval_frequency=30)
+S0 = np.array([0.5, 0.5])
+
+
+def recording_buffers(script, monkeypatch) -> list:
+    """The ReplayBuffers that script.main creates, appended to the returned list."""
+    buffers = []
+
+    class Recording(script.ReplayBuffer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            buffers.append(self)
+
+    monkeypatch.setattr(script, "ReplayBuffer", Recording)
+    return buffers
+
+
+@pytest.mark.parametrize("num_envs, stored, episodes_started", [(1, 59, 9), (2, 58, 10)])
+def test_the_autoreset_step_is_not_stored(num_envs, stored, episodes_started, tmp_path, monkeypatch):
+    """Every stored (s, a, s') follows the true dynamics s'_2 = 1.1 s_2 + 0.2 a (the (last obs,
+    reset obs) pair of an autoreset step would not); 60 transitions in 7-step episodes: K = 1 makes
+    8 episodes and 4 steps of a 9th, its last transition still pending; K = 2 makes 4 episodes and 2
+    steps per env (30 transitions each), one pending per env."""
+    monkeypatch.chdir(tmp_path)
+    buffers = recording_buffers(mpc_td3, monkeypatch)
+    result = mpc_td3.main(mpc_td3.Args(num_envs=num_envs, **SHORT))
+    (rb,) = buffers
+    assert not rb.full and rb.pos == stored and result["steps"] == 60
+    obs, next_obs, actions = rb.obs[: rb.pos], rb.next_obs[: rb.pos], rb.actions[: rb.pos, 0]
+    np.testing.assert_allclose(next_obs[:, 1], 1.1 * obs[:, 1] + 0.2 * actions, rtol=0, atol=1e-12)
+    noise = next_obs[:, 0] - (0.9 * obs[:, 0] + 0.35 * obs[:, 1] + 0.0813 * actions)
+    assert np.all((noise >= -0.1 - 1e-12) & (noise <= 1e-12))
+    assert not np.any(np.all(next_obs == S0, axis=1))  # no transition into a reset state
+    assert np.all(obs == S0, axis=1).sum() == episodes_started
+    assert len(result["episode_returns"]) == 8
+    assert np.all(rb.warm["sol"]["kind"][: rb.pos] == 0) and np.all(rb.warm["next_sol"]["kind"][: rb.pos] == 0)  # V
+    # a transition's s' is the next stored transition's s in its env: the warm start at s' is that solve's
+    same = np.flatnonzero(np.all(next_obs[:-num_envs] == obs[num_envs:], axis=1))
+    assert same.size > 40
+    np.testing.assert_array_equal(rb.warm["next_sol"]["u0"][same], rb.warm["sol"]["u0"][same + num_envs])
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_two_envs_train_end_to_end(script, tmp_path, monkeypatch, capsys):
+    """K = 2: the same number of updates per transition as K = 1 (29 actor updates of 4 samples in
+    160 transitions), evaluations at the step counts, θ moves; the async envs give the same run."""
+    monkeypatch.chdir(tmp_path)
+    result = script.main(script.Args(env="linear_system", seed=3, num_envs=2, **TINY))
+    printed = capsys.readouterr().out
+    assert result["steps"] == 160 and [e[0] for e in result["evaluations"]] == [0, 100, 160]
+    assert result["policy_gradients"] == 29 * 4
+    theta, theta0 = np.array(list(result["theta"].values())), np.array(list(result["theta_initial"].values()))
+    assert np.all(np.isfinite(theta)) and np.max(np.abs(theta - theta0)) > 1e-4
+    assert np.isfinite(result["eval_return"]) and result["solves"] >= 160
+    # the progress: the phases, and the first phase's expected duration after ESTIMATE_AFTER steps
+    assert "phases collecting (steps 0-50), critic warm-up (steps 51-100), MPC actor updates (steps 101-159)" in printed
+    assert f"collecting: " in printed and f"over its first {mpc_td3.ESTIMATE_AFTER}" in printed, printed
+    assert "MPC actor updates: about" in printed
+    assert set(result["phase_steps"]) == {"collecting", "critic warm-up", "MPC actor updates"}
+    assert sum(result["phase_steps"].values()) == 160
+    if script is mpc_td3:
+        asynchronous = script.main(script.Args(env="linear_system", seed=3, num_envs=2, async_envs=True, **TINY))
+        assert asynchronous["theta"] == result["theta"] and asynchronous["evaluations"] == result["evaluations"]
+        assert asynchronous["episode_returns"] == result["episode_returns"]
+
+
+@pytest.mark.parametrize("script, stop_after", [(mpc_td3, 14), (mpc_ddpg, 46)], ids=["td3-at-episode-end", "ddpg"])
+def test_two_envs_resume_equals_the_uninterrupted_run(script, stop_after, tmp_path, monkeypatch):
+    """A stop at 14 transitions is at the end of both envs' first episodes (7 steps each): the
+    checkpoint's envs reset at the next step, as the uninterrupted run's do (ReplayableEnv)."""
+    monkeypatch.chdir(tmp_path)
+    args = dict(SHORT, num_envs=2)
+    full = script.main(script.Args(**args))
+    stopped = script.main(script.Args(**args), stop_after=stop_after)
+    assert stopped["interrupted"] and stopped["steps"] == stop_after
+    state = torch.load(stopped["outputs"]["checkpoint (θ, networks)"], weights_only=True)["resume"]
+    assert state["autoreset"].tolist() == ([True, True] if stop_after == 14 else [False, False])
+    same_run(script.main(script.Args(resume=f"runs/{stopped['run_name']}")), full)
+
+
+def test_replay_buffer_warm_starts_from_arrays():
+    """The rebuilt warm start: u0 and success exact, w and the multipliers to float32 precision;
+    it starts the solver as the Solution does (same solution, as few iterations); the filled rows
+    round-trip through torch.save / torch.load(weights_only=True)."""
+    args = mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass", horizon=10))
+    mpc, env = mpc_td3.make_mpc(args), mpc_td3.make_env(args)
+    rb = mpc_td3.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
+    nw, ng = (max(mpc.transcription(kind).nw for kind in "VQ"), max(mpc.transcription(kind).ng for kind in "VQ"))
+    assert rb.nbytes_per_transition() == 8 * (2 * 9 + 3 + 2) + 2 * (1 + 1 + 8 * 3 + 4 * (2 * nw + ng))
+    obs, _ = env.reset(seed=0)
+    sols = [mpc.solve(obs)]
+    for _ in range(4):
+        obs, *_ = env.step(sols[-1].u0)
+        sols.append(mpc.solve(obs, warm_start=mpc.shift(sols[-1])))
+    for i in range(4):
+        rb.add(sols[i].P[: mpc.nx], sols[i + 1].P[: mpc.nx], sols[i].u0, -1.0, 0.0, sols[i], sols[i + 1])
+    buffer = io.BytesIO()
+    torch.save(rb.state_dict(), buffer)
+    buffer.seek(0)
+    loaded = mpc_td3.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
+    loaded.load_state_dict(torch.load(buffer, weights_only=True))
+    assert (loaded.pos, loaded.full) == (4, False)
+    for i in range(4):
+        for side, original in (("sol", sols[i]), ("next_sol", sols[i + 1])):
+            warm = loaded.solution(side, i)
+            assert warm.kind == "V" and warm.success == original.success
+            np.testing.assert_array_equal(warm.u0, original.u0)
+            for name in ("w", "lam_g", "lam_x"):
+                np.testing.assert_allclose(getattr(warm, name), getattr(original, name), rtol=1e-6, atol=1e-6 * np.abs(getattr(original, name)).max())
+        s = sols[i + 1].P[: mpc.nx]
+        from_solution, from_arrays = mpc.solve(s, warm_start=sols[i]), mpc.solve(s, warm_start=loaded.solution("sol", i))
+        assert from_arrays.success and from_arrays.iterations <= from_solution.iterations + 1
+        np.testing.assert_allclose(from_arrays.u0, from_solution.u0, atol=1e-6)
+    assert loaded.solution("sol", 5) is None  # a row without a Solution (the MLP actor's)
+    rng = np.random.default_rng(0)
+    *_, warm, next_warm = loaded.sample(3, rng)
+    assert len(warm) == len(next_warm) == 3 and all(w.kind == "V" for w in warm + next_warm)
