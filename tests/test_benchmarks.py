@@ -52,3 +52,28 @@ def test_solve_timings_smallest(tmp_path):
             # IPOPT's own warm and cold solves differ by ~1e-6, its relaxed bounds and tol 1e-8)
             assert r["max_u0_diff"] < (1e-6 if r["env"] == "chain_mass" else 1e-4), r
     assert all(r["failures"] == 0 for r in rows if r["solver"] == "ipopt")
+
+
+def test_vector_env_speed_smallest(tmp_path):
+    from benchmarks import vector_env_speed
+
+    out = tmp_path / "vector.csv"
+    args = vector_env_speed.Args(env="linear_system", horizon=5, num_envs=(1, 2), async_num_envs=(), total_timesteps=50,
+                                 learning_starts=10, actor_starts=30, buffer_transitions=20, batch_size=4, repeats=2,
+                                 out=str(out))
+    rows = vector_env_speed.main(args)
+    header, table = read_csv(out)
+    assert header == list(vector_env_speed.COLUMNS) and len(table) == len(rows)
+    values = {r["quantity"]: r["value"] for r in rows if r["section"] == "buffer"}
+    n_obs, n_act = 2, 1
+    # the arrays (float64) and per side: kind, success, u0 (float64), w, lam_x, lam_g (float32)
+    import envs
+
+    mpc = envs.make_mpc("linear_system", N=5)
+    nw, ng = (max(mpc.transcription(k).nw for k in "VQ"), max(mpc.transcription(k).ng for k in "VQ"))
+    assert values["bytes per transition, ReplayBuffer (arrays, float32 warm starts)"] == \
+        8 * (2 * n_obs + n_act + 2) + 2 * (2 + 8 * n_act + 4 * (2 * nw + ng))
+    assert values["1e6 transitions, ReplayBuffer"] < values["1e6 transitions, previous buffer"]
+    sps = {(r["quantity"], r["num_envs"]): r["value"] for r in rows if r["section"] == "SPS"}
+    assert {q for q, _ in sps} == {"collecting", "critic warm-up", "MPC actor updates", "all"}
+    assert all(v > 0 for v in sps.values())
