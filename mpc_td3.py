@@ -612,7 +612,8 @@ class PhaseProgress:
         self.run_name, self.phases, self.predict = run_name, [p for p in phases if p[2] > p[1]], predict
         self.bar, self.phase, self.last = None, None, time.perf_counter()
         self.seconds, self.steps = defaultdict(float), defaultdict(int)  # per phase, in this process
-        tqdm.tqdm.write(f"{run_name}: phases " + ", ".join(f"{name} (steps {lo}-{hi - 1})" for name, lo, hi in self.phases))
+        if self.phases:
+            tqdm.tqdm.write(f"{run_name}: phases " + ", ".join(f"{name} (steps {lo}-{hi - 1})" for name, lo, hi in self.phases))
 
     def update(self, step: int):
         """Env step `step` (0-based) is done."""
@@ -654,7 +655,7 @@ class PhaseProgress:
 def training_phases(args: Args, actor_starts: int, is_mpc: bool) -> list[tuple[str, int, int]]:
     """(name, first step, last step + 1): the updates start at steps > learning_starts, the actor's
     at steps > actor_starts (the MLP actor's at learning_starts)."""
-    end = max(args.total_timesteps, 1)
+    end = args.total_timesteps
     learning, acting = min(args.learning_starts + 1, end), min(actor_starts + 1, end)
     return [("collecting" if is_mpc else "random actions", 0, learning), ("critic warm-up", learning, acting),
             ("MPC actor updates" if is_mpc else "actor updates", acting, end)]

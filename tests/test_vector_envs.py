@@ -92,11 +92,12 @@ def test_two_envs_train_end_to_end(script, tmp_path, monkeypatch, capsys):
 @pytest.mark.parametrize("script, stop_after", [(mpc_td3, 14), (mpc_ddpg, 46)], ids=["td3-at-episode-end", "ddpg"])
 def test_two_envs_resume_equals_the_uninterrupted_run(script, stop_after, tmp_path, monkeypatch):
     """A stop at 14 transitions is at the end of both envs' first episodes (7 steps each): the
-    checkpoint's envs reset at the next step, as the uninterrupted run's do (ReplayableEnv)."""
+    checkpoint's envs reset at the next step, as the uninterrupted run's do (ReplayableEnv). The
+    TD3 run is stopped and resumed with --async-envs (the envs replay in their worker processes)."""
     monkeypatch.chdir(tmp_path)
     args = dict(SHORT, num_envs=2)
     full = script.main(script.Args(**args))
-    stopped = script.main(script.Args(**args), stop_after=stop_after)
+    stopped = script.main(script.Args(**args, async_envs=script is mpc_td3), stop_after=stop_after)
     assert stopped["interrupted"] and stopped["steps"] == stop_after
     state = torch.load(stopped["outputs"]["checkpoint (θ, networks)"], weights_only=True)["resume"]
     assert state["autoreset"].tolist() == ([True, True] if stop_after == 14 else [False, False])
