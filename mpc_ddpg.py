@@ -18,7 +18,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import multiprocessing
 import random
 import signal
 import sys
@@ -591,11 +590,11 @@ class PhaseProgress:
     """The training's progress, one tqdm bar per phase: their costs per step differ 10-100x (up to
     learning_starts the action solve; then a critic update too; after actor_starts also the batch
     solves and policy gradients of the actor updates), so that one bar's rate and ETA would
-    mislead. The first ESTIMATE_AFTER steps of a phase give its expected duration, printed, and
-    for the MPC actor's phase a first estimate from the warm-up's solve times (`predict`)."""
+    mislead. The first ESTIMATE_AFTER steps of a phase give its expected duration, printed (the
+    next phase's cost is not known before: its batch solves are warm-started from the buffer)."""
 
-    def __init__(self, run_name: str, phases: list[tuple[str, int, int]], predict=None):
-        self.run_name, self.phases, self.predict = run_name, [p for p in phases if p[2] > p[1]], predict
+    def __init__(self, run_name: str, phases: list[tuple[str, int, int]]):
+        self.run_name, self.phases = run_name, [p for p in phases if p[2] > p[1]]
         self.bar, self.phase, self.last = None, None, time.perf_counter()
         self.seconds, self.steps = defaultdict(float), defaultdict(int)  # per phase, in this process
         if self.phases:
@@ -617,16 +616,8 @@ class PhaseProgress:
         self.bar.update(1)
         if self.steps[name] == ESTIMATE_AFTER and step + 1 < hi:
             per_step = self.seconds[name] / self.steps[name]
-            lines = [f"{name}: {1e3 * per_step:.1f} ms per step over its first {ESTIMATE_AFTER}, "
-                     f"about {tqdm.tqdm.format_interval((hi - step - 1) * per_step)} for its {hi - step - 1} more steps"]
-            following = self.phases[self.phases.index(phase) + 1:]
-            if self.predict is not None and following and following[-1][0] == "MPC actor updates":
-                actor_name, actor_lo, actor_hi = following[-1]
-                actor_per_step = per_step + self.predict()
-                lines.append(f"{actor_name}: about {tqdm.tqdm.format_interval((actor_hi - actor_lo) * actor_per_step)} "
-                             f"({1e3 * actor_per_step:.0f} ms per step, estimated from the action solves)")
-            for line in lines:
-                tqdm.tqdm.write(f"{self.run_name}: {line}")
+            tqdm.tqdm.write(f"{self.run_name}: {name}: {1e3 * per_step:.1f} ms per step over its first {ESTIMATE_AFTER}, "
+                            f"about {tqdm.tqdm.format_interval((hi - step - 1) * per_step)} for its {hi - step - 1} more steps")
 
     def set_postfix(self, **values):
         self.postfix = values
@@ -777,11 +768,7 @@ def main(args: Args, stop_after: int | None = None):
     # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
     checkpoint_path, evaluations_path = f"{run_dir}/checkpoint.cleanrl_model", f"{run_dir}/evaluations.csv"
     stop, global_step = stop_on_signals(), start_step
-
-    def predict_actor_step() -> float:  # seconds an MPC actor update adds per step: its batch solves
-        return args.batch_size * (1 + 1 / args.policy_frequency) * timers["action_solve"] / max(solves, 1)
-
-    progress = PhaseProgress(run_name, training_phases(args, actor_starts, is_mpc), predict_actor_step if is_mpc else None)
+    progress = PhaseProgress(run_name, training_phases(args, actor_starts, is_mpc))
     progress.set_postfix(eval=f"{eval_return:.4g}")
     midpoint = (action_low + action_high) / 2.0  # the action of the envs that reset (ignored)
     while global_step < args.total_timesteps:

@@ -77,10 +77,10 @@ def test_two_envs_train_end_to_end(script, tmp_path, monkeypatch, capsys):
     theta, theta0 = np.array(list(result["theta"].values())), np.array(list(result["theta_initial"].values()))
     assert np.all(np.isfinite(theta)) and np.max(np.abs(theta - theta0)) > 1e-4
     assert np.isfinite(result["eval_return"]) and result["solves"] >= 160
-    # the progress: the phases, and the first phase's expected duration after ESTIMATE_AFTER steps
+    # the progress: the phases, and each phase's expected duration after ESTIMATE_AFTER of its steps
     assert "phases collecting (steps 0-50), critic warm-up (steps 51-100), MPC actor updates (steps 101-159)" in printed
-    assert f"collecting: " in printed and f"over its first {mpc_td3.ESTIMATE_AFTER}" in printed, printed
-    assert "MPC actor updates: about" in printed
+    assert "collecting: " in printed and f"over its first {mpc_td3.ESTIMATE_AFTER}" in printed, printed
+    assert "critic warm-up: " in printed and "MPC actor updates: " in printed and "more steps" in printed
     assert set(result["phase_steps"]) == {"collecting", "critic warm-up", "MPC actor updates"}
     assert sum(result["phase_steps"].values()) == 160
     if script is mpc_td3:
