@@ -331,8 +331,9 @@ class ReplayBuffer:
 
     A warm start keeps what MPC.solve reads of a Solution: the problem kind and the primal-dual
     point w, lam_g, lam_x (float32: a starting point needs no more), plus u0 (float64, exact) and
-    success: until the actor starts, u0 at s' is the target action. sample() rebuilds Solutions
-    for the sampled rows only; they are warm starts, not solutions to differentiate (no P)."""
+    success: until the actor starts, u0 at s' is the target action. warm_starts(side, rows)
+    rebuilds Solutions of sampled rows only; they are warm starts, not solutions to differentiate
+    (no P)."""
 
     ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
     SIDES = ("sol", "next_sol")  # the warm starts at s and at s'
@@ -371,18 +372,25 @@ class ReplayBuffer:
         self.pos = (self.pos + 1) % self.buffer_size
         self.full = self.full or self.pos == 0
 
-    def solution(self, side: str, i: int) -> Solution | None:
-        """The warm start of row i (side "sol": at s, "next_sol": at s') as a Solution, or None."""
-        warm = self.warm[side]
-        if warm["kind"][i] < 0:
-            return None
-        kind = self.KINDS[warm["kind"][i]]
-        prob = self.mpc.transcription(kind)
-        w = warm["w"][i, : prob.nw].astype(np.float64)
-        return Solution(success=bool(warm["success"][i]), status="warm start (replay buffer)", iterations=0,
-                        solve_time=0.0, u0=warm["u0"][i].copy(), value=float("nan"), x=w[prob.idx_x], u=w[prob.idx_u],
-                        kind=kind, w=w, lam_g=warm["lam_g"][i, : prob.ng].astype(np.float64),
-                        lam_x=warm["lam_x"][i, : prob.nw].astype(np.float64), P=np.zeros(0), solver=self.mpc.solver)
+    def warm_starts(self, side: str, idx) -> list[Solution | None]:
+        """The warm starts of rows idx (side "sol": at s, "next_sol": at s') as Solutions (None: a row
+        without one); the rows of a problem kind are converted to float64 at once."""
+        warm, sols = self.warm[side], [None] * len(idx)
+        kinds = warm["kind"][idx]
+        for k in np.unique(kinds[kinds >= 0]):
+            rows = np.flatnonzero(kinds == k)
+            kind = self.KINDS[k]
+            prob = self.mpc.transcription(kind)
+            w = warm["w"][idx[rows], : prob.nw].astype(np.float64)
+            lam_g = warm["lam_g"][idx[rows], : prob.ng].astype(np.float64)
+            lam_x = warm["lam_x"][idx[rows], : prob.nw].astype(np.float64)
+            x, u = w[:, prob.idx_x], w[:, prob.idx_u]
+            u0, success = warm["u0"][idx[rows]], warm["success"][idx[rows]]
+            for j, row in enumerate(rows):
+                sols[row] = Solution(success=bool(success[j]), status="warm start (replay buffer)", iterations=0,
+                                     solve_time=0.0, u0=u0[j], value=float("nan"), x=x[j], u=u[j], kind=kind, w=w[j],
+                                     lam_g=lam_g[j], lam_x=lam_x[j], P=np.zeros(0), solver=self.mpc.solver)
+        return sols
 
     def state_dict(self) -> dict:
         """The filled rows as tensors (torch.load(weights_only=True) reads them back)."""
@@ -403,7 +411,7 @@ class ReplayBuffer:
     def sample(self, batch_size, rng):
         idx = rng.integers(0, self.buffer_size if self.full else self.pos, size=batch_size)
         tensors = (torch.as_tensor(x[idx], dtype=torch.float32) for x in (self.obs, self.actions, self.next_obs, self.rewards, self.dones))
-        return (*tensors, *([self.solution(side, i) for i in idx] for side in self.SIDES))
+        return (*tensors, idx)  # the rows: their warm starts are rebuilt when needed (warm_starts)
 
 
 def replay_env(env, seed: int, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
@@ -847,14 +855,14 @@ def main(args: Args, stop_after: int | None = None):
                     qf.input_std.copy_(torch.as_tensor(inputs.std(axis=0)).clamp(min=INPUT_STD_MIN))
             if global_step > args.learning_starts:
                 t0 = time.perf_counter()
-                data_obs, data_actions, data_next_obs, data_rewards, data_dones, data_sols, data_next_sols = rb.sample(args.batch_size, rng)
+                data_obs, data_actions, data_next_obs, data_rewards, data_dones, rows = rb.sample(args.batch_size, rng)
                 with torch.no_grad():
                     if is_mpc and global_step <= actor_starts:
                         # until the actor starts θ' = θ = θ0, so π_θ'(s') is the action already solved at s'
-                        next_state_actions = torch.as_tensor(np.stack([sol.u0 for sol in data_next_sols]), dtype=torch.float32)
-                        valid_targets = torch.tensor([sol.success for sol in data_next_sols])
+                        next_state_actions = torch.as_tensor(rb.warm["next_sol"]["u0"][rows], dtype=torch.float32)
+                        valid_targets = torch.as_tensor(rb.warm["next_sol"]["success"][rows])
                     else:
-                        next_state_actions = target_actor(data_next_obs, warm_starts=data_next_sols)
+                        next_state_actions = target_actor(data_next_obs, warm_starts=rb.warm_starts("next_sol", rows))
                         valid_targets = target_actor.last_success
                     qf1_next_target = qf1_target(data_next_obs, next_state_actions)
                     next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
@@ -876,7 +884,7 @@ def main(args: Args, stop_after: int | None = None):
                 if global_step % args.policy_frequency == 0:
                     if global_step > actor_starts:
                         t0 = time.perf_counter()
-                        actor_actions = actor(data_obs, warm_starts=data_sols)
+                        actor_actions = actor(data_obs, warm_starts=rb.warm_starts("sol", rows))
                         valid = actor.last_success
                         t1 = time.perf_counter()
                         # samples whose MPC solve failed are masked out of the actor loss

@@ -5,15 +5,16 @@
    (ListBuffer below: two Solution objects per transition, the one at s' shared with the next
    transition's s), and the memory of 1e6 transitions. Then, in this process and on the same
    real transitions (a closed loop of the MPC with exploration noise), the time of `add`, of
-   `sample` (batch_size) and of the batch solve warm-started from the sampled Solutions (what the
-   target actor does), old vs new, with the solver's iterations.
+   `sample` (batch_size; new: with the rebuilding of the s' warm starts) and of the batch solve
+   warm-started from the sampled Solutions (what the target actor does), old vs new, with the
+   solver's iterations.
 2. SPS (env transitions per second) of short mpc_td3.py runs for each K, per training phase, from
    the script's own phase timers (PhaseProgress): collecting (action solves), critic warm-up
    (+ a critic update per transition) and MPC actor updates (+ target and actor batch solves and
    policy gradients per transition). Every K makes one update per transition (Args.num_envs), so
    the phases with updates cost about the same per transition for every K.
 
-    python benchmarks/vector_env_speed.py     # ~5 min on 2 shared cores
+    python benchmarks/vector_env_speed.py     # ~3 min on 2 shared cores
 """
 
 import os
@@ -53,11 +54,13 @@ class Args:
     """K of the timed runs (SyncVectorEnv)"""
     async_num_envs: tuple[int, ...] = (2, 4)
     """K of the timed runs with --async-envs (() for none)"""
-    total_timesteps: int = 330
+    total_timesteps: int = 600
     """env transitions per timed run"""
-    learning_starts: int = 100
-    actor_starts: int = 250
+    learning_starts: int = 200
+    actor_starts: int = 450
     """the MPC actor's updates run from here to total_timesteps"""
+    run_repeats: int = 2
+    """timed runs per K (interleaved); each phase's SPS is the best of them (the least disturbed by other load)"""
     buffer_transitions: int = 200
     """real transitions of the closed loop that fill both buffers (part 1)"""
     batch_size: int = 32
@@ -91,8 +94,12 @@ class ListBuffer:
 
 
 def solution_bytes(sol) -> int:
-    """Memory of one Solution: the object, its __dict__, its arrays (data included) and scalars."""
-    return sys.getsizeof(sol) + sys.getsizeof(sol.__dict__) + sum(sys.getsizeof(v) for v in sol.__dict__.values() if v is not None)
+    """Memory of one Solution: the object, its __dict__, its scalars and arrays (with the data of
+    the arrays they view: w, lam_g, lam_x are views of the solver's outputs), malloc's overhead aside."""
+    def size(v):
+        return sys.getsizeof(v) + (v.base.nbytes if isinstance(v, np.ndarray) and isinstance(v.base, np.ndarray) else 0)
+
+    return sys.getsizeof(sol) + sys.getsizeof(sol.__dict__) + sum(size(v) for v in sol.__dict__.values() if v is not None)
 
 
 def closed_loop(args: Args, mpc, env, n: int) -> list[tuple]:
@@ -137,7 +144,11 @@ def buffer_rows(args: Args) -> list[dict]:
         for name, rb in (("old", old), ("new", new)):
             rng = np.random.default_rng(r)  # the same rows for both
             t0 = time.perf_counter()
-            _, _, next_obs, _, _, _, next_sols = rb.sample(args.batch_size, rng)
+            if rb is old:
+                _, _, next_obs, _, _, _, next_sols = rb.sample(args.batch_size, rng)
+            else:
+                _, _, next_obs, _, _, rows = rb.sample(args.batch_size, rng)
+                next_sols = rb.warm_starts("next_sol", rows)
             times[name]["sample"] += time.perf_counter() - t0
             for t, theta in thetas.items():
                 t1 = time.perf_counter()
@@ -164,31 +175,35 @@ def buffer_rows(args: Args) -> list[dict]:
 
 
 def speed_rows(args: Args) -> list[dict]:
-    rows, base = [], {}
     runs = [(k, False) for k in args.num_envs] + [(k, True) for k in args.async_num_envs]
+    best = {}  # (K, async, phase) -> the best SPS over the repeats
     with tempfile.TemporaryDirectory() as folder:
         cwd = os.getcwd()
         os.chdir(folder)
         try:
-            for k, asynchronous in runs:
-                run_args = mpc_td3.Args(env=args.env, horizon=args.horizon, seed=args.seed, num_envs=k, async_envs=asynchronous,
-                                        total_timesteps=args.total_timesteps, learning_starts=args.learning_starts,
-                                        actor_starts=args.actor_starts, eval_frequency=10**9, eval_episodes=1)
-                with open(os.devnull, "w") as null, redirect_stdout(null), redirect_stderr(null):
-                    result = mpc_td3.main(run_args)
-                seconds, steps = result["phase_seconds"], result["phase_steps"]
-                for phase in PHASES + ("all",):
-                    n = sum(steps.values()) if phase == "all" else steps.get(phase, 0)
-                    s = sum(seconds.values()) if phase == "all" else seconds.get(phase, 0.0)
-                    sps = n / s if s > 0 else float("nan")
-                    if k == 1 and not asynchronous:
-                        base[phase] = sps
-                    rows.append({"section": "SPS", "quantity": phase, "num_envs": k, "async_envs": asynchronous,
-                                 "value": sps, "unit": "env steps/s"})
-                    rows.append({"section": "SPS ratio", "quantity": phase, "num_envs": k, "async_envs": asynchronous,
-                                 "value": sps / base.get(phase, float("nan")), "unit": "vs K=1 sync"})
+            for _ in range(args.run_repeats):
+                for k, asynchronous in runs:
+                    run_args = mpc_td3.Args(env=args.env, horizon=args.horizon, seed=args.seed, num_envs=k,
+                                            async_envs=asynchronous, total_timesteps=args.total_timesteps,
+                                            learning_starts=args.learning_starts, actor_starts=args.actor_starts,
+                                            eval_frequency=10**9, eval_episodes=1)
+                    with open(os.devnull, "w") as null, redirect_stdout(null), redirect_stderr(null):
+                        result = mpc_td3.main(run_args)
+                    seconds, steps = result["phase_seconds"], result["phase_steps"]
+                    for phase in PHASES + ("all",):
+                        n = sum(steps.values()) if phase == "all" else steps.get(phase, 0)
+                        t = sum(seconds.values()) if phase == "all" else seconds.get(phase, 0.0)
+                        sps = n / t if t > 0 else float("nan")
+                        best[k, asynchronous, phase] = max(best.get((k, asynchronous, phase), 0.0), sps)
         finally:
             os.chdir(cwd)
+    rows = []
+    for (k, asynchronous, phase), sps in best.items():
+        base = best.get((1, False, phase), float("nan"))
+        rows.append({"section": "SPS", "quantity": phase, "num_envs": k, "async_envs": asynchronous, "value": sps,
+                     "unit": "env steps/s"})
+        rows.append({"section": "SPS ratio", "quantity": phase, "num_envs": k, "async_envs": asynchronous,
+                     "value": sps / base, "unit": "vs K=1 sync"})
     return rows
 
 

@@ -59,7 +59,7 @@ def test_vector_env_speed_smallest(tmp_path):
 
     out = tmp_path / "vector.csv"
     args = vector_env_speed.Args(env="linear_system", horizon=5, num_envs=(1, 2), async_num_envs=(), total_timesteps=50,
-                                 learning_starts=10, actor_starts=30, buffer_transitions=20, batch_size=4, repeats=2,
+                                 learning_starts=10, actor_starts=30, buffer_transitions=20, batch_size=4, repeats=2, run_repeats=1,
                                  out=str(out))
     rows = vector_env_speed.main(args)
     header, table = read_csv(out)

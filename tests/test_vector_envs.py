@@ -128,16 +128,18 @@ def test_replay_buffer_warm_starts_from_arrays():
     assert (loaded.pos, loaded.full) == (4, False)
     for i in range(4):
         for side, original in (("sol", sols[i]), ("next_sol", sols[i + 1])):
-            warm = loaded.solution(side, i)
+            (warm,) = loaded.warm_starts(side, np.array([i]))
             assert warm.kind == "V" and warm.success == original.success
             np.testing.assert_array_equal(warm.u0, original.u0)
             for name in ("w", "lam_g", "lam_x"):
                 np.testing.assert_allclose(getattr(warm, name), getattr(original, name), rtol=1e-6, atol=1e-6 * np.abs(getattr(original, name)).max())
         s = sols[i + 1].P[: mpc.nx]
-        from_solution, from_arrays = mpc.solve(s, warm_start=sols[i]), mpc.solve(s, warm_start=loaded.solution("sol", i))
+        from_solution, from_arrays = mpc.solve(s, warm_start=sols[i]), mpc.solve(s, warm_start=loaded.warm_starts("sol", np.array([i]))[0])
         assert from_arrays.success and from_arrays.iterations <= from_solution.iterations + 1
         np.testing.assert_allclose(from_arrays.u0, from_solution.u0, atol=1e-6)
-    assert loaded.solution("sol", 5) is None  # a row without a Solution (the MLP actor's)
+    assert loaded.warm_starts("sol", np.array([5, 0]))[0] is None  # a row without a Solution (the MLP actor's)
     rng = np.random.default_rng(0)
-    *_, warm, next_warm = loaded.sample(3, rng)
-    assert len(warm) == len(next_warm) == 3 and all(w.kind == "V" for w in warm + next_warm)
+    *_, rows = loaded.sample(3, rng)
+    warm, next_warm = loaded.warm_starts("sol", rows), loaded.warm_starts("next_sol", rows)
+    assert np.all(rows < 4) and all(w.kind == "V" for w in warm + next_warm)
+    np.testing.assert_array_equal(np.stack([w.u0 for w in next_warm]), np.stack([sols[i + 1].u0 for i in rows]))
