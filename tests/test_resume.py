@@ -10,6 +10,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import glob
+import time
 
 import numpy as np
 import pytest
@@ -49,8 +50,12 @@ def test_resume_equals_the_uninterrupted_run(script, tmp_path, monkeypatch, caps
     stopped = script.main(script.Args(env="linear_system", seed=3, **RESUME), stop_after=130)
     assert stopped["interrupted"] and stopped["steps"] == 130
     run_dir = f"runs/{stopped['run_name']}"
+    # TensorBoard reads a folder's event files in the order of their names: the second of their
+    # creation, then a per-process counter compared as text (…9 after …10); a new second for each
+    time.sleep(1.1)
     again = script.main(script.Args(resume=run_dir, total_timesteps=5, seed=9), stop_after=150)  # other options are ignored
     assert again["interrupted"] and again["steps"] == 150
+    time.sleep(1.1)
     resumed = script.main(script.Args(resume=run_dir + "/"))
     assert not resumed["interrupted"] and resumed["run_name"] == stopped["run_name"]
     same_run(resumed, full)
