@@ -98,8 +98,9 @@ class Args:
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
     """NLP iteration limit of the MPC"""
-    workers: int = 1
-    """processes for the batch solves of the actor updates (MPCLayer workers)"""
+    workers: int | None = None
+    """threads for the MPC batch solves and their backward (MPCLayer workers; None: one per CPU this
+    process may use)"""
     actor: Literal["mpc", "mlp"] = "mpc"
     """the actor: the MPC (θ learned) or CleanRL's MLP (baseline)"""
     theta_transform: Literal["exp", "square"] = "exp"
@@ -475,7 +476,7 @@ def build_actor(args: Args, env):
         target_actor = Actor(env)
         target_actor.load_state_dict(actor.state_dict())
         return actor, target_actor
-    actor = MPCActor(MPCLayer(make_mpc(args), workers=args.workers), args.env, args.theta_transform, args.theta_bounds)
+    actor = MPCActor(MPCLayer(make_mpc(args), workers=args.workers or len(os.sched_getaffinity(0))), args.env, args.theta_transform, args.theta_bounds)
     return actor, TargetMPCActor(actor)
 
 
@@ -566,7 +567,7 @@ def validate(args: Args):
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
         ("--mpc-tol", args.mpc_tol > 0, "> 0"),
         ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
-        ("--workers", args.workers >= 1, "≥ 1"),
+        ("--workers", args.workers is None or args.workers >= 1, "≥ 1"),
         ("--num-envs", args.num_envs >= 1, "≥ 1"),
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
         ("--learning-rate", args.learning_rate > 0, "> 0"),
