@@ -25,6 +25,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import hashlib
+import itertools
 import os
 import platform
 import shutil
@@ -768,8 +769,8 @@ class MPC:
         return self.parallel_map(lambda job: self.solve(*job), jobs, workers)
 
     def parallel_map(self, fn, items: Sequence, workers: int) -> list:
-        """[fn(item) for item in items], spread over `workers` threads in contiguous chunks (the
-        calling thread takes the first chunk; the others run in a pool kept between calls).
+        """[fn(item) for item in items], spread over `workers` threads (the calling thread and a
+        pool kept between calls), each taking the next item when it is done with one.
         fn must only call this MPC's solves and sensitivities (they are thread-safe)."""
         items = list(items)
         workers = max(1, min(int(workers), len(items)))
@@ -779,16 +780,24 @@ class MPC:
             self.close()
             self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers - 1, thread_name_prefix="mpc")
             self._pool_workers = workers - 1
-        bounds = np.linspace(0, len(items), workers + 1).astype(int)
-        chunks = [items[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+        results: list = [None] * len(items)
+        next_index = itertools.count()  # next() on it is atomic under the GIL
 
-        def run_chunk(chunk: list) -> list:
-            self._thread_local.in_pool = True
-            return [fn(item) for item in chunk]
+        def work(in_pool: bool) -> None:
+            self._thread_local.in_pool = in_pool
+            try:
+                for i in iter(next_index.__next__, None):
+                    if i >= len(items):
+                        return
+                    results[i] = fn(items[i])
+            finally:
+                self._thread_local.in_pool = False
 
-        futures = [self._pool.submit(run_chunk, chunk) for chunk in chunks[1:]]
-        first = [fn(item) for item in chunks[0]]
-        return first + [out for future in futures for out in future.result()]
+        futures = [self._pool.submit(work, True) for _ in range(workers - 1)]
+        work(False)
+        for future in futures:
+            future.result()
+        return results
 
     def close(self) -> None:
         """Shut down the threads of solve_batch and parallel_map, if any."""
@@ -1032,7 +1041,7 @@ class MPCLayer(torch.nn.Module):
     counts the failed solves: their actions are clipped fallbacks, their values 0, and
     their gradients zero. After a policy backward, `n_degenerate` counts the gradients
     whose KKT system was singular or ill-conditioned (regularized best effort, see
-    MPC.active_set). `workers` > 1 spreads the batch solves and their backward over threads.
+    MPC.active_set). `workers` > 1 spreads the batch solves over threads.
     """
 
     def __init__(self, mpc: MPC, workers: int = 1) -> None:
@@ -1869,7 +1878,9 @@ class _PolicyFunction(torch.autograd.Function):
         g = grad_a.detach().cpu().numpy()
         t0 = time.perf_counter()
         before = mpc.degenerate_gradients
-        vjps = mpc.parallel_map(lambda i: mpc.policy_vjps(ctx.sols[i], g[i]), range(len(ctx.sols)), ctx.layer.workers)
+        # sequential: in threads the many small numpy and CasADi calls of a VJP contend for the GIL
+        # (2 threads were 1.5x slower than one here)
+        vjps = [mpc.policy_vjps(sol, g[i]) for i, sol in enumerate(ctx.sols)]
         ctx.layer.last_sensitivity_time = time.perf_counter() - t0
         ctx.layer.n_degenerate = mpc.degenerate_gradients - before
         grad_theta = np.sum([gt for gt, _ in vjps], axis=0)
@@ -1892,8 +1903,7 @@ class _ValueFunction(torch.autograd.Function):
     def backward(ctx, grad_v: torch.Tensor):
         mpc = ctx.layer.mpc
         g = grad_v.detach().cpu().numpy()
-        grads_P = np.stack(mpc.parallel_map(lambda i: g[i] * mpc.lagrangian_gradient(ctx.sols[i]),
-                                            range(len(ctx.sols)), ctx.layer.workers))
+        grads_P = np.stack([g[i] * mpc.lagrangian_gradient(sol) for i, sol in enumerate(ctx.sols)])
         theta_slice = mpc.transcription("V").theta_in_P
         grad_theta = torch.as_tensor(grads_P[:, theta_slice].sum(axis=0), dtype=torch.float64)
         grad_obs = torch.as_tensor(grads_P[:, :mpc.nx], dtype=torch.float64)

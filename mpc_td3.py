@@ -99,7 +99,7 @@ class Args:
     mpc_max_iter: int = 100
     """NLP iteration limit of the MPC"""
     workers: int | None = None
-    """threads for the MPC batch solves and their backward (MPCLayer workers; None: one per CPU this
+    """threads for the MPC batch solves (MPCLayer workers; None: one per CPU this
     process may use)"""
     actor: Literal["mpc", "mlp"] = "mpc"
     """the actor: the MPC (θ learned) or CleanRL's MLP (baseline)"""

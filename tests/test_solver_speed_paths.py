@@ -2,7 +2,7 @@
 
 - the compiled stage-wise objective gradient and constraint Jacobian (`jac_fg` of sqpmethod,
   `grad_f`/`jac_g` of IPOPT) against CasADi's own AD of the whole transcription, on every task;
-- thread-parallel `solve_batch` and `MPCLayer` backward (workers=2) against the sequential
+- thread-parallel `solve_batch` and `MPCLayer` (workers=2) against the sequential
   results, at closed-loop chain_mass states with input bounds active;
 - the buffered nlpsol call: per-call statistics (not summed over calls) and failure handling.
 """
