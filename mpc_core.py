@@ -681,7 +681,7 @@ class MPC:
             w = guess["x0"].copy()
             lam_g, lam_x, value, g = np.zeros(prob.ng), np.zeros(prob.nw), np.nan, None
         solve_time = time.perf_counter() - t0
-        finite = np.all(np.isfinite(w)) and np.all(np.isfinite(lam_g)) and np.all(np.isfinite(lam_x))
+        finite = np.isfinite(w).all() and np.isfinite(lam_g).all() and np.isfinite(lam_x).all()
         if not finite:
             success = False
             w = np.where(np.isfinite(w), w, guess["x0"])
@@ -1255,8 +1255,8 @@ class _SolverBuffer:
             self._buffer.set_arg(i, memoryview(a))
         for i, a in enumerate(self._out.values()):
             self._buffer.set_res(i, memoryview(a))
-        self._stats: dict = {}
-        self._totals: dict = {}
+        self._raw: dict = {}  # the buffer memory's statistics after the last call and before it
+        self._raw_before: dict = {}
 
     def __call__(self, **inputs: np.ndarray) -> tuple[dict[str, np.ndarray], dict]:
         unknown = set(inputs) - set(self._in)
@@ -1267,15 +1267,13 @@ class _SolverBuffer:
         self._evaluate()
         if self._buffer.ret() != 0:
             raise RuntimeError(f"{self.fn.name()} failed (return code {self._buffer.ret()})")
-        stats = self._buffer.stats()
-        for key, value in stats.items():
-            if key.startswith(("t_wall_", "t_proc_", "n_call_")):
-                stats[key], self._totals[key] = value - self._totals.get(key, 0), value
-        self._stats = stats
-        return {name: out.copy() for name, out in self._out.items()}, self._stats
+        self._raw_before, self._raw = self._raw, self._buffer.stats()
+        return {name: out.copy() for name, out in self._out.items()}, self._raw  # iter_count etc.: this call's
 
     def stats(self) -> dict:
-        return self._stats
+        """The last call's statistics, timers and call counters included."""
+        return {key: value - self._raw_before.get(key, 0) if key.startswith(("t_wall_", "t_proc_", "n_call_"))
+                else value for key, value in self._raw.items()}
 
 
 class _BufferedFunction:
