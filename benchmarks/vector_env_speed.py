@@ -1,7 +1,7 @@
 """Speed of mpc_td3.py with K vector envs (--num-envs, --async-envs), and the replay buffer's memory.
 
 1. The replay buffer on chain_mass (the task's defaults: n_mass 3, N 10): bytes per transition of
-   mpc_td3.ReplayBuffer (preallocated arrays, float32 warm starts) and of the previous design
+   training_support.ReplayBuffer (preallocated arrays, float32 warm starts) and of the previous design
    (ListBuffer below: two Solution objects per transition, the one at s' shared with the next
    transition's s), and the memory of 1e6 transitions. Then, in this process and on the same
    real transitions (a closed loop of the MPC with exploration noise), the time of `add`, of
@@ -36,6 +36,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mpc_td3  # noqa: E402
+import training_support  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -72,7 +73,7 @@ class Args:
 
 
 class ListBuffer:
-    """The previous mpc_td3.ReplayBuffer: float64 arrays and two lists of Solution objects."""
+    """The ReplayBuffer that mpc_td3.py had before: float64 arrays and two lists of Solution objects."""
 
     def __init__(self, buffer_size, obs_dim, action_dim):
         self.obs, self.next_obs = np.zeros((buffer_size, obs_dim)), np.zeros((buffer_size, obs_dim))
@@ -125,7 +126,7 @@ def buffer_rows(args: Args) -> list[dict]:
     mpc, env = mpc_td3.make_mpc(task), mpc_td3.make_env(task)
     n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
     transitions = closed_loop(args, mpc, env, args.buffer_transitions)
-    new, old = mpc_td3.ReplayBuffer(len(transitions), n_obs, n_act, mpc), ListBuffer(len(transitions), n_obs, n_act)
+    new, old = training_support.ReplayBuffer(len(transitions), n_obs, n_act, mpc), ListBuffer(len(transitions), n_obs, n_act)
     # old: the arrays, two list slots and one Solution per transition (the one at s' is the next one's at s)
     old_bytes = 8 * (2 * n_obs + n_act + 2) + 2 * 8 + solution_bytes(transitions[0][5])
     new_bytes = new.nbytes_per_transition()

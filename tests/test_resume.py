@@ -19,6 +19,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import mpc_ddpg
 import mpc_td3
+import training_support
 from test_td3_ddpg import TINY
 
 # TINY with evaluations at 80 and 160. linear_system's episodes have 100 steps: a stop at 130 is in the
@@ -153,7 +154,7 @@ def test_replay_restores_every_task_env(task):
         obs, *_ = env.step(action)
         episode_actions.append(torch.as_tensor(action))
     replayed = envs.make_env(task)
-    np.testing.assert_array_equal(mpc_td3.replay_env(replayed, args.seed, episode_rng, episode_actions), obs)
+    np.testing.assert_array_equal(training_support.replay_env(replayed, args.seed, episode_rng, episode_actions), obs)
     for _ in range(3):
         action = env.action_space.sample()
         np.testing.assert_array_equal(replayed.step(action)[0], env.step(action)[0])

@@ -18,6 +18,7 @@ import torch
 
 import mpc_ddpg
 import mpc_td3
+import training_support
 from test_resume import same_run
 from test_td3_ddpg import TINY
 
@@ -79,7 +80,7 @@ def test_two_envs_train_end_to_end(script, tmp_path, monkeypatch, capsys):
     assert np.isfinite(result["eval_return"]) and result["solves"] >= 160
     # the progress: the phases, and each phase's expected duration after ESTIMATE_AFTER of its steps
     assert "phases collecting (steps 0-50), critic warm-up (steps 51-100), MPC actor updates (steps 101-159)" in printed
-    assert "collecting: " in printed and f"over its first {mpc_td3.ESTIMATE_AFTER}" in printed, printed
+    assert "collecting: " in printed and f"over its first {training_support.ESTIMATE_AFTER}" in printed, printed
     assert "critic warm-up: " in printed and "MPC actor updates: " in printed and "more steps" in printed
     assert set(result["phase_steps"]) == {"collecting", "critic warm-up", "MPC actor updates"}
     assert sum(result["phase_steps"].values()) == 160
@@ -110,7 +111,7 @@ def test_replay_buffer_warm_starts_from_arrays():
     round-trip through torch.save / torch.load(weights_only=True)."""
     args = mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass", horizon=10))
     mpc, env = mpc_td3.make_mpc(args), mpc_td3.make_env(args)
-    rb = mpc_td3.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
+    rb = training_support.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
     nw, ng = (max(mpc.transcription(kind).nw for kind in "VQ"), max(mpc.transcription(kind).ng for kind in "VQ"))
     assert rb.nbytes_per_transition() == 8 * (2 * 9 + 3 + 2) + 2 * (1 + 1 + 8 * 3 + 4 * (2 * nw + ng))
     obs, _ = env.reset(seed=0)
@@ -123,7 +124,7 @@ def test_replay_buffer_warm_starts_from_arrays():
     buffer = io.BytesIO()
     torch.save(rb.state_dict(), buffer)
     buffer.seek(0)
-    loaded = mpc_td3.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
+    loaded = training_support.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
     loaded.load_state_dict(torch.load(buffer, weights_only=True))
     assert (loaded.pos, loaded.full) == (4, False)
     for i in range(4):
