@@ -378,6 +378,8 @@ class MPC:
         self.p_stage0 = self._parse_p_stage(p_stage0, np.zeros((self.N + 1, self.n_p_stage)))
 
         self._problems = {"V": _Transcription(ocp, with_action=False), "Q": _Transcription(ocp, with_action=True)}
+        Q = self._problems["Q"]
+        self._q_rows_in_v = np.setdiff1d(np.arange(Q.ng), Q.idx_a)  # rows of Q that V also has, in V's order
         # nlpsol Functions keep per-call state, so each thread has its own (built from one spec)
         self._solver_specs: dict[tuple, tuple[str, str, dict, dict]] = {}
         self._thread_local = threading.local()
@@ -620,7 +622,7 @@ class MPC:
         g = None
         if sol_v.g is not None:
             g = np.empty(Q.ng)
-            g[np.setdiff1d(np.arange(Q.ng), Q.idx_a)] = sol_v.g
+            g[self._q_rows_in_v] = sol_v.g
             g[Q.idx_a] = sol_v.w[iu0] - a
         return Solution(success=True, status=Q_FROM_V, iterations=0, solve_time=0.0, u0=a.copy(), value=sol_v.value,
                         x=sol_v.x, u=sol_v.u, kind="Q", w=sol_v.w, lam_g=lam_g, lam_x=lam_x, P=P,
@@ -648,7 +650,7 @@ class MPC:
         if sol.kind == kind:
             return sol.lam_g, sol.lam_x
         V, Q = self._problems["V"], self._problems["Q"]
-        keep_q = np.setdiff1d(np.arange(Q.ng), Q.idx_a)  # rows of Q that V also has, in order
+        keep_q = self._q_rows_in_v
         lam_x = sol.lam_x.copy()
         iu0 = V.idx_u[0]
         if kind == "Q":  # V -> Q: the u0 bound multiplier becomes ζ
