@@ -38,16 +38,20 @@ from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
+import hpipm_qp
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-SOLVERS = ("ipopt", "fatrop", "sqp_hpipm")  # names accepted by MPC(..., solver=...)
+SOLVERS = ("ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct")  # names accepted by MPC(..., solver=...)
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
 DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
 HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
+HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest IPM iterations on chain_mass)
+HPIPM_TOL_COMP = 1e-10  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off)
+HPIPM_STATUS_NAMES = {1: "max_iter", 2: "min_step", 3: "nan"}  # HPIPM return codes other than success (0)
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the same point (see MPC.solve)
@@ -301,21 +305,27 @@ class MPC:
     Args:
         ocp: the problem.
         theta0: initial θ, name -> array (every name of ocp.theta).
-        solver: "ipopt" (default), "fatrop" (structure-exploiting interior point) or
-            "sqp_hpipm" (exact-Hessian SQP whose QPs HPIPM solves by a Riccati recursion); the
-            last two fall back to IPOPT on failure when `fallback` is True.
+        solver: "ipopt" (default), "fatrop" (structure-exploiting interior point),
+            "sqp_hpipm" (CasADi's exact-Hessian sqpmethod whose QPs HPIPM solves by a Riccati
+            recursion, through CasADi's HPIPM plugin) or "sqp_hpipm_direct" (the same
+            algorithm with its loop in Python and HPIPM called directly, `_StructuredSQP`:
+            faster for large stages (chain_mass n_mass ≥ 5, N = 40), slower for small ones and
+            in threads; see hpipm_qp for a faster HPIPM build); all but IPOPT fall back to
+            IPOPT on failure when `fallback` is True.
         p0: default values of the non-learnable parameters, name -> array.
         p_stage0: default values of the stage-varying parameters, name -> array (N+1, dim)
             (stage k's value in row k; the terminal cost and constraints see row N), or a
             (dim,) array used at every stage.
         tol: NLP tolerance; max_iter: iteration limit; fallback: retry a failed structured
             solve with IPOPT; solver_options: extra options passed to casadi.nlpsol (plugin
-            options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}).
+            options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}); for
+            "sqp_hpipm_direct" only {"sqp_hpipm_direct.library_dir": folder}, the folder of the
+            libhpipm.so to call ("casadi": CasADi's; default: `hpipm_qp.default_library_dir()`).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
         jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
-            steps) to C and use them for the sensitivities and, in the "ipopt" and "sqp_hpipm"
-            solvers, for the Hessian of the Lagrangian, the objective gradient and the
+            steps) to C and use them for the sensitivities and, in the "ipopt", "sqp_hpipm" and
+            "sqp_hpipm_direct" solvers, for the Hessian of the Lagrangian, the objective gradient and the
             constraint Jacobian (assembled from the stages). None (default): compile if a C compiler
             exists, else CasADi's virtual machine with one warning per process; True: compile
             (VM with a warning if that fails); False: VM. Compiled code is cached on disk
@@ -345,13 +355,21 @@ class MPC:
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
-        if solver == "sqp_hpipm" and ocp.nhf > 0:  # CasADi's HPIPM interface rejects terminal-stage slacks
-            raise ValueError("solver 'sqp_hpipm' does not support terminal constraints (h_terminal); "
+        if solver in ("sqp_hpipm", "sqp_hpipm_direct") and ocp.nhf > 0:  # no terminal-stage slacks in either
+            raise ValueError(f"solver {solver!r} does not support terminal constraints (h_terminal); "
                              "use 'ipopt' or 'fatrop'")
         self.ocp, self.solver, self.fallback = ocp, solver, fallback
         self.tol, self.max_iter, self.active_set_tol = float(tol), int(max_iter), float(active_set_tol)
         self.jit = _resolve_jit(jit)
         self.solver_options = dict(solver_options or {})
+        unknown = [k for k in self.solver_options
+                   if k.startswith("sqp_hpipm_direct.") and k != "sqp_hpipm_direct.library_dir"]
+        if unknown:
+            raise ValueError(f"unknown sqp_hpipm_direct options {unknown}; it takes only "
+                             "'sqp_hpipm_direct.library_dir'")
+        library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir")
+        if library_dir not in (None, "casadi") and not os.path.exists(os.path.join(library_dir, "libhpipm.so")):
+            raise ValueError(f"sqp_hpipm_direct.library_dir: no libhpipm.so in {library_dir!r}")
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
         self._theta_shapes = {n: s.shape for n, s in ocp.theta.items()}
@@ -500,13 +518,21 @@ class MPC:
 
     # ---- solvers --------------------------------------------------------------------------
 
-    def _get_solver(self, kind: str, solver: str, warm: bool, tol: float | None = None) -> "_SolverBuffer":
+    def _get_solver(self, kind: str, solver: str, warm: bool, tol: float | None = None) -> "_SolverBuffer | _StructuredSQP":
         """The nlpsol of one (problem kind, solver, warm, tol) combination for the calling thread,
         built on first use (tol None: the MPC's tolerance)."""
         key = (kind, solver, warm, tol)
         solvers = self._thread_local.__dict__.setdefault("solvers", {})
         if key not in solvers:
             with _BUILD_LOCK:
+                if solver == "sqp_hpipm_direct":
+                    tol_nlp = self.tol if tol is None else tol
+                    prob = self._problems[kind]
+                    library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir",
+                                                          hpipm_qp.default_library_dir())
+                    solvers[key] = _StructuredSQP(prob, prob.stage_kkt(self.jit), tol_nlp, self.max_iter,
+                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, HPIPM_MU0, library_dir)
+                    return solvers[key]
                 if key not in self._solver_specs:
                     self._solver_specs[key] = self._solver_spec(*key)
                 name, plugin, nlp, opts = self._solver_specs[key]
@@ -528,7 +554,7 @@ class MPC:
                              "ipopt.warm_start_slack_bound_push": 1e-9,
                              "ipopt.warm_start_slack_bound_frac": 1e-9,
                              "ipopt.warm_start_mult_bound_push": 1e-9})
-        elif solver == "sqp_hpipm":  # exact-Hessian SQP, structured QPs (Riccati) by HPIPM
+        elif solver == "sqp_hpipm":  # CasADi's exact-Hessian SQP, QPs by its HPIPM plugin
             s, qp_tol = prob.stage_structure, min(HPIPM_TOL, tol_nlp)
             opts.update({"qpsol": "hpipm", "max_iter": self.max_iter, "tol_pr": tol_nlp, "tol_du": tol_nlp,
                          "print_header": False, "print_iteration": False, "print_status": False,
@@ -1276,6 +1302,276 @@ class _SolverBuffer:
         """The last call's statistics, timers and call counters included."""
         return {key: value - self._raw_before.get(key, 0) if key.startswith(("t_wall_", "t_proc_", "n_call_"))
                 else value for key, value in self._raw.items()}
+
+
+class _FunctionBuffer:
+    """A Function evaluated on numpy arrays allocated once (CasADi's Function.buffer): `inputs[i]`
+    and `outputs[i]` hold the nonzeros (column-major); `()` evaluates in place."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._buffer, self._evaluate = fn.buffer()
+        self.inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self) -> None:
+        self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError(f"{self.fn.name()} failed (return code {self._buffer.ret()})")
+
+
+class _StructuredSQP:
+    """Exact-Hessian SQP whose QPs HPIPM solves by its Riccati-based interior point method,
+    called directly (hpipm_qp) instead of through CasADi's conic interface.
+
+    Why not CasADi's sqpmethod + 'hpipm' plugin: that interface puts a box on every variable
+    (±1e8 for an infinite bound) and builds HPIPM's workspace on every call; on chain_mass
+    (n_mass 5, N 40) its QPs took 8.7 ms per solve where acados' took 1.8. Here the QP has
+    boxes only where the NLP has finite bounds (x_0 = s and u_0 = a become boxes), every
+    workspace is allocated once, and the QP data are scattered from the compiled stage-wise
+    Jacobian and Hessian (`_StageKKT.jac_fg_function`, `hessian_function`) by precomputed
+    index maps.
+
+    Stage k of the QP: HPIPM state x_k, HPIPM input [u_k; σ_k]; the steps d = w⁺ - w are the
+    unknowns. Iteration (as CasADi's sqpmethod): stop when the primal infeasibility and the
+    Lagrangian gradient (with the bound multipliers) are ≤ tol; else solve the QP at (w, λ),
+    take a step α·d with an ℓ1-merit Armijo backtracking line search, λ ← λ + α(λ_QP − λ).
+
+    Called like `_SolverBuffer`: f(x0=, lam_x0=, lam_g0=, p=, lbx=, ubx=, lbg=, ubg=) ->
+    ({"x", "f", "g", "lam_x", "lam_g"}, stats); stats: return_status, success, iter_count,
+    qp_iterations (HPIPM's, all QPs), t_wall_{total,jac_fg,hess,qp,hpipm} (s; qp: assembling and
+    solving the QPs, hpipm: HPIPM's part of it). One instance per thread.
+    """
+
+    MAX_LINE_SEARCH = 3  # backtracking steps (CasADi sqpmethod's max_iter_ls)
+    ARMIJO = 1e-4  # sufficient-decrease constant of the line search
+    BACKTRACK = 0.8  # step reduction per backtracking step (0.5 after a non-finite trial point)
+    MIN_STEP = 1e-8  # smallest step fraction tried
+
+    def __init__(self, prob: "_Transcription", stages: "_StageKKT", tol: float, max_iter: int, qp_tol: float,
+                 qp_mode: str, qp_mu0: float | None = None, library_dir: str | None = None) -> None:
+        if prob.idx_sigN.size or prob.idx_hN.size:
+            raise ValueError("solver 'sqp_hpipm_direct' does not support terminal constraints (h_terminal)")
+        self.tol, self.max_iter = tol, max_iter
+        self.nw, self.ng = prob.nw, prob.ng
+        self.jac_fg = _FunctionBuffer(stages.jac_fg_function())
+        self.hess = _FunctionBuffer(stages.hessian_function(upper=False))
+        self.hess.inputs[2][:] = 1.0  # lam_f
+        N, nx = prob.idx_x.shape[0] - 1, prob.idx_x.shape[1]
+        x_idx = [prob.idx_x[k] for k in range(N + 1)]
+        u_idx = [np.concatenate([prob.idx_u[k], prob.idx_sig[k]]).astype(int) for k in range(N)] + [np.zeros(0, int)]
+        # boxes: x_0 (= s), u_0 (= a) in the Q-problem, and every finite variable bound
+        fixed_x0 = np.zeros(prob.nw, bool)
+        fixed_x0[prob.idx_x[0]] = True
+        fixed_u0 = np.zeros(prob.nw, bool)
+        fixed_u0[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = True
+        finite = np.isfinite(prob.lbw) | np.isfinite(prob.ubw)
+        boxed = finite | fixed_x0 | fixed_u0
+        idxbx = tuple(tuple(np.flatnonzero(boxed[x_idx[k]]).tolist()) for k in range(N + 1))
+        idxbu = tuple(tuple(np.flatnonzero(boxed[u_idx[k]]).tolist()) for k in range(N + 1))
+        dims = hpipm_qp.OcpQpDims(nx=(nx,) * (N + 1), nu=tuple(len(u) for u in u_idx), idxbx=idxbx, idxbu=idxbu,
+                         ng=tuple(len(r) for r in prob.idx_h) + (0,))
+        self.qp = hpipm_qp.OcpQp(dims, mode=qp_mode, tol=qp_tol, mu0=qp_mu0, library_dir=library_dir,
+                                 tol_comp=min(qp_tol, HPIPM_TOL_COMP))
+        off = self.qp.offsets
+        self.w_of_x = np.concatenate(x_idx)  # HPIPM's x buffer (all stages) -> w
+        self.w_of_u = np.concatenate(u_idx)
+        # HPIPM's bound order per stage: [boxed u; boxed x]
+        self.w_of_box = np.concatenate([np.concatenate([u_idx[k][list(idxbu[k])], x_idx[k][list(idxbx[k])]])
+                                        for k in range(N + 1)]).astype(int)
+        self.box_is_u = np.concatenate([np.r_[np.ones(len(idxbu[k]), bool), np.zeros(len(idxbx[k]), bool)]
+                                        for k in range(N + 1)])
+        # the constraint row that fixes a boxed variable (x_0 - s, u_0 - a), else -1
+        row_of_fixed = np.full(prob.nw, -1)
+        row_of_fixed[prob.idx_x[0]] = prob.idx_s
+        row_of_fixed[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = prob.idx_a
+        self.box_row = row_of_fixed[self.w_of_box]
+        self.box_var = self.box_row < 0
+        self.g_of_lg = np.concatenate([prob.idx_h[k] for k in range(N)]).astype(int)
+        self.g_of_b = np.concatenate([prob.idx_gap[k] for k in range(N)]).astype(int)
+
+        # stage and position of each variable in HPIPM's blocks
+        stage_of, in_x, pos = np.full(prob.nw, -1), np.zeros(prob.nw, bool), np.zeros(prob.nw, int)
+        for k in range(N + 1):
+            stage_of[x_idx[k]], in_x[x_idx[k]], pos[x_idx[k]] = k, True, np.arange(nx)
+            stage_of[u_idx[k]], pos[u_idx[k]] = k, np.arange(len(u_idx[k]))
+        nu = np.array(dims.nu)
+        row_stage, row_pos, row_kind = np.full(prob.ng, -1), np.zeros(prob.ng, int), np.zeros(prob.ng, int)
+        for k in range(N):  # kind 1: dynamics gap (x_{k+1} - f_k), 2: general row; 0: fixing row
+            row_stage[prob.idx_gap[k]], row_pos[prob.idx_gap[k]], row_kind[prob.idx_gap[k]] = k, np.arange(nx), 1
+            nh = len(prob.idx_h[k])
+            row_stage[prob.idx_h[k]], row_pos[prob.idx_h[k]], row_kind[prob.idx_h[k]] = k, np.arange(nh), 2
+        ng_k = np.array(dims.ng)
+
+        jac_sp = self.jac_fg.fn.sparsity_out(3)
+        ji, jj = (np.asarray(a, int) for a in jac_sp.get_triplet())
+        k_row, k_col = row_stage[ji], stage_of[jj]
+        self._scatter = []  # (data field, destination, source nonzero, sign) per block
+
+        def add(field: str, dest: np.ndarray, src: np.ndarray, sign: float, source: str) -> None:
+            self._scatter.append((field, dest.astype(int), src.astype(int), sign, source))
+
+        gap = (row_kind[ji] == 1) & (k_col == k_row)  # entries of x_{k+1} (identity) are left out
+        sel = np.flatnonzero(gap & in_x[jj])
+        add("A", off["A"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
+        sel = np.flatnonzero(gap & ~in_x[jj])
+        add("B", off["B"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
+        ident = np.flatnonzero((row_kind[ji] == 1) & (k_col == k_row + 1))
+        if ident.size != N * nx or not np.all(in_x[jj[ident]]):
+            raise AssertionError("the dynamics rows must be x_{k+1} - f_k(x_k, u_k)")
+        general = row_kind[ji] == 2
+        if np.any(general & (k_col != k_row)):
+            raise AssertionError("a general constraint couples two stages")
+        sel = np.flatnonzero(general & in_x[jj])
+        add("C", off["C"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
+        sel = np.flatnonzero(general & ~in_x[jj])
+        add("D", off["D"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
+
+        hess_sp = self.hess.fn.sparsity_out(0)
+        hi, hj = (np.asarray(a, int) for a in hess_sp.get_triplet())
+        if np.any(stage_of[hi] != stage_of[hj]):
+            raise AssertionError("the Hessian of the Lagrangian couples two stages")
+        k = stage_of[hi]
+        sel = np.flatnonzero(in_x[hi] & in_x[hj])
+        add("Q", off["Q"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nx, sel, 1.0, "hess")
+        sel = np.flatnonzero(~in_x[hi] & ~in_x[hj])
+        add("R", off["R"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
+        sel = np.flatnonzero(~in_x[hi] & in_x[hj])  # S_k: rows u, columns x (the mirror entries are implied)
+        add("S", off["S"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
+        colind, rowind = (np.asarray(a, np.int32) for a in jac_sp.get_ccs())
+        self._jac = sp.csc_matrix((self.jac_fg.outputs[3], rowind, colind), shape=(prob.ng, prob.nw))  # shares memory
+        # masks of the infinite sides of the boxes and general rows
+        qp_masks = {}
+        lbw_box, ubw_box = prob.lbw[self.w_of_box], prob.ubw[self.w_of_box]
+        lower_inf = np.where(self.box_var, np.isinf(lbw_box), False)
+        upper_inf = np.where(self.box_var, np.isinf(ubw_box), False)
+        is_u = self.box_is_u
+        qp_masks["lbu_mask"], qp_masks["ubu_mask"] = (~lower_inf[is_u]).astype(float), (~upper_inf[is_u]).astype(float)
+        qp_masks["lbx_mask"], qp_masks["ubx_mask"] = (~lower_inf[~is_u]).astype(float), (~upper_inf[~is_u]).astype(float)
+        qp_masks["lg_mask"] = np.isfinite(prob.lbg[self.g_of_lg]).astype(float)
+        qp_masks["ug_mask"] = np.isfinite(prob.ubg[self.g_of_lg]).astype(float)
+        self.qp.set_masks(**qp_masks)
+        self.n_box_u = int(is_u.sum())
+        self._stats: dict = {}
+
+    def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
+                 ubg: np.ndarray, lam_x0: np.ndarray | None = None,
+                 lam_g0: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        t_start = time.perf_counter()
+        t_jac = t_hess = t_qp = t_hpipm = 0.0
+        qp, data, sol = self.qp, self.qp.data, self.qp.sol
+        w = np.array(x0, float)
+        lam_g = np.zeros(self.ng) if lam_g0 is None else np.array(lam_g0, float)
+        lam_x = np.zeros(self.nw) if lam_x0 is None else np.array(lam_x0, float)
+        jf, hs = self.jac_fg, self.hess
+        jf.inputs[1][:] = p
+        hs.inputs[1][:] = p
+        f_out, grad, g, jac = jf.outputs
+
+        def evaluate(point: np.ndarray) -> bool:
+            nonlocal t_jac
+            t = time.perf_counter()
+            jf.inputs[0][:] = point
+            jf()
+            t_jac += time.perf_counter() - t
+            return bool(np.isfinite(f_out[0]) and np.isfinite(g).all())
+
+        def infeasibility(point: np.ndarray) -> np.ndarray:
+            """Violations of the constraint rows and of the variable bounds."""
+            return np.concatenate([np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0),
+                                   np.maximum(lbx - point, 0.0) + np.maximum(point - ubx, 0.0)])
+
+        finite_lb_box = np.where(self.box_var, lbx[self.w_of_box], 0.0)
+        finite_ub_box = np.where(self.box_var, ubx[self.w_of_box], 0.0)
+        inf_lb, inf_ub = ~np.isfinite(finite_lb_box), ~np.isfinite(finite_ub_box)
+        lg_row, ug_row = lbg[self.g_of_lg], ubg[self.g_of_lg]
+        inf_lg, inf_ug = ~np.isfinite(lg_row), ~np.isfinite(ug_row)
+        is_u = self.box_is_u
+        status, success, iterations, qp_iterations, sigma = "unknown", False, 0, 0, 0.0
+        if not evaluate(w):
+            status = "Non_finite_at_initial_point"
+        while status == "unknown":
+            viol = infeasibility(w)
+            du = np.max(np.abs(grad + self._jac.T @ lam_g + lam_x), initial=0.0)
+            if np.max(viol, initial=0.0) <= self.tol and du <= self.tol:
+                status, success = "Solve_Succeeded", True
+                break
+            if iterations == self.max_iter:
+                status = "Maximum_Iterations_Exceeded"
+                break
+            t = time.perf_counter()
+            hs.inputs[0][:] = w
+            hs.inputs[3][:] = lam_g
+            hs()
+            t_hess += time.perf_counter() - t
+            t = time.perf_counter()
+            values = {"jac": jac, "hess": hs.outputs[0]}
+            for field, dest, src, sign, source in self._scatter:
+                data[field][dest] = sign * values[source][src]
+            n_b, n_x, n_u = self.g_of_b.size, self.w_of_x.size, self.w_of_u.size
+            data["b"][:n_b] = -g[self.g_of_b]
+            data["q"][:n_x] = grad[self.w_of_x]
+            data["r"][:n_u] = grad[self.w_of_u]
+            w_box, g_box = w[self.w_of_box], -g[np.maximum(self.box_row, 0)]
+            lb = np.where(self.box_var, np.where(inf_lb, 0.0, finite_lb_box - w_box), g_box)
+            ub = np.where(self.box_var, np.where(inf_ub, 0.0, finite_ub_box - w_box), g_box)
+            data["lbu"][:self.n_box_u], data["ubu"][:self.n_box_u] = lb[is_u], ub[is_u]
+            data["lbx"][:lb.size - self.n_box_u], data["ubx"][:lb.size - self.n_box_u] = lb[~is_u], ub[~is_u]
+            g_rows = g[self.g_of_lg]
+            data["lg"][:g_rows.size] = np.where(inf_lg, 0.0, lg_row - g_rows)
+            data["ug"][:g_rows.size] = np.where(inf_ug, 0.0, ug_row - g_rows)
+            t_call = time.perf_counter()
+            qp_status, qp_iter = qp.solve()
+            t_hpipm += time.perf_counter() - t_call
+            t_qp += time.perf_counter() - t
+            iterations += 1
+            qp_iterations += qp_iter
+            step = np.empty(self.nw)
+            step[self.w_of_x] = sol["x"][:n_x]
+            step[self.w_of_u] = sol["u"][:n_u]
+            lam_box = sol["lam_ub"][:lb.size] - sol["lam_lb"][:lb.size]
+            lam_g_qp = np.zeros(self.ng)
+            lam_g_qp[self.g_of_b] = -sol["pi"][:n_b]
+            lam_g_qp[self.g_of_lg] = sol["lam_ug"][:g_rows.size] - sol["lam_lg"][:g_rows.size]
+            lam_g_qp[self.box_row[~self.box_var]] = lam_box[~self.box_var]
+            lam_x_qp = np.zeros(self.nw)
+            lam_x_qp[self.w_of_box[self.box_var]] = lam_box[self.box_var]
+            if qp_status == 3 or not (np.isfinite(step).all() and np.isfinite(lam_box).all()):
+                status = f"QP_failed_{HPIPM_STATUS_NAMES.get(qp_status, qp_status)}"
+                break
+            # ℓ1-merit backtracking line search
+            sigma = max(sigma, 1.01 * max(np.max(np.abs(lam_g_qp), initial=0.0), np.max(np.abs(lam_x_qp), initial=0.0)))
+            phi0 = f_out[0] + sigma * viol.sum()
+            slope = grad @ step - sigma * viol.sum()
+            alpha = 1.0
+            trial = 0
+            while True:  # Armijo trials; a trial point where f or g is not finite does not count
+                finite = evaluate(w + alpha * step)
+                if finite and f_out[0] + sigma * infeasibility(w + alpha * step).sum() <= phi0 + self.ARMIJO * alpha * slope:
+                    break
+                trial += finite
+                if trial >= self.MAX_LINE_SEARCH and finite or alpha < self.MIN_STEP:
+                    break
+                alpha *= self.BACKTRACK if finite else 0.5
+            if not finite:
+                status = "Non_finite_step"
+                break
+            w += alpha * step
+            lam_g += alpha * (lam_g_qp - lam_g)
+            lam_x += alpha * (lam_x_qp - lam_x)
+        total = time.perf_counter() - t_start
+        self._stats = {"return_status": status, "success": success, "iter_count": iterations,
+                       "qp_iterations": qp_iterations, "t_wall_total": total, "t_wall_jac_fg": t_jac,
+                       "t_wall_hess": t_hess, "t_wall_qp": t_qp, "t_wall_hpipm": t_hpipm}
+        return {"x": w, "f": f_out.copy(), "g": g.copy(), "lam_x": lam_x, "lam_g": lam_g}, self._stats
+
+    def stats(self) -> dict:
+        """The last call's statistics."""
+        return dict(self._stats)
 
 
 class _BufferedFunction:

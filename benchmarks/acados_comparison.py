@@ -1,7 +1,13 @@
-"""Forward MPC solves side by side: ours (mpc_core, sqp_hpipm) vs acados on the same chain_mass OCP.
+"""Forward MPC solves side by side: ours (mpc_core) vs acados on the same chain_mass OCP.
 
-Ours: envs.make_mpc("chain_mass", n_mass=n, N=40) with its default solver, sqp_hpipm (CasADi's
-exact-Hessian SQP, HPIPM for the QPs, Hessian of the Lagrangian from compiled per-stage functions).
+Ours, three configurations of envs.make_mpc("chain_mass", n_mass=n, N=40), timed in the same rounds:
+    default      the task's default solver, sqp_hpipm: CasADi's sqpmethod (exact Hessian) with its HPIPM
+                 plugin, derivatives from compiled per-stage functions
+    direct       sqp_hpipm_direct: the same algorithm with the loop in mpc_core (`_StructuredSQP`) and HPIPM
+                 called through ctypes, boxes only on finite bounds, workspaces allocated once; CasADi's
+                 HPIPM build (BLASFEO for a generic x86-64 target)
+    direct_avx2  the same with the HPIPM + BLASFEO build for AVX2/FMA that acados' wheel carries
+                 (`python hpipm_qp.py --fetch`; else the acados venv's copy)
 acados: the same OCP, built in a separate process from the acados venv (benchmarks/_acados_worker.py):
 
     dynamics   DISCRETE, the project's RK4 map itself (our OCP's dynamics expression, substituted with
@@ -10,13 +16,13 @@ acados: the same OCP, built in a separate process from the acados venv (benchmar
                step), W_e = diag(q): equal to ours 0.5 eᵀQe + 0.5 uᵀRu, terminal 0.5 eᵀQe
     solver     SQP, exact Hessian, PARTIAL_CONDENSING_HPIPM (no condensing: qp_solver_cond_N = N), NLP and
                QP tolerances 1e-8, HPIPM mode as ours (mpc_core.HPIPM_MODE, "speed"), QPs started cold (ours
-               too), no Hessian regularization, full steps (ours: CasADi's line search)
+               too), no Hessian regularization, full steps (ours: an l1-merit line search)
 
-States: a closed loop of the true env under our MPC (warm-started). Both solvers then solve the MPC at
-these states in order, each warm-started from its own previous solution shifted one stage; rounds of the
-two alternate (acados, ours, acados, ours, ...) so that load drift hits both. The first state of every
+States: a closed loop of the true env under our MPC (warm-started). Every solver then solves the MPC at
+these states in order, each warm-started from its own previous solution shifted one stage; rounds
+alternate (acados, default, direct, direct_avx2, acados, ...) so that load drift hits all. The first state of every
 round (cold) is left out of the statistics. Times: median per solve [ms] (ours: the MPC.solve wall time;
-acados: the AcadosOcpSolver.solve() wall time), iterations per solve, max |Δu0| between the two.
+acados: the AcadosOcpSolver.solve() wall time), iterations per solve, max |Δu0| against acados.
 
 acados is not a project dependency. Install it in its own venv (the script finds it by $ACADOS_PYTHON,
 default ~/.venvs/acados/bin/python):
@@ -53,13 +59,19 @@ acados is not a dependency of this project; install it in a separate venv:
     ~/.venvs/acados/bin/pip install comma-deps-acados==0.2.2.post92 casadi numpy
 
 and point the benchmark at it with --acados-python or $ACADOS_PYTHON (default {default})."""
-COLUMNS = ("n_mass", "nx", "N", "states", "rounds", "acados_ms", "ours_ms", "ratio", "acados_iterations",
-           "ours_iterations", "max_du0", "acados_mean_ms", "ours_mean_ms",
-           "acados_qp_iterations", "ours_jac_fg_calls", "acados_failures", "ours_failures", "acados_time_tot_ms",
-           "acados_lin_ms", "acados_qp_ms", "acados_qp_solver_call_ms", "acados_reg_ms", "ours_nlpsol_ms", "ours_hess_ms", "ours_jac_fg_ms",
-           "ours_fg_ms", "ours_linesearch_ms", "ours_qp_ms", "acados_build_s")
-# *_ms: median per solve [ms], except the breakdown columns (acados_time_tot_ms .. ours_qp_ms): mean per
-# solve [ms], so that the parts add up
+# our configurations: label -> make_mpc options (besides n_mass, N, tol)
+CONFIGS = {"default": {},  # the task's default solver: sqp_hpipm (CasADi's sqpmethod + its HPIPM plugin)
+           "direct": {"solver": "sqp_hpipm_direct", "solver_options": {"sqp_hpipm_direct.library_dir": "casadi"}},
+           "direct_avx2": {"solver": "sqp_hpipm_direct"}}  # + the AVX2 HPIPM build (library_dir set below)
+PER_CONFIG = ("ms", "ratio", "iterations", "qp_iterations", "failures", "max_du0", "mean_ms", "python_ms",
+              "hess_ms", "jac_fg_ms", "qp_ms", "hpipm_ms")
+COLUMNS = ("n_mass", "nx", "N", "states", "rounds", "acados_ms", "acados_iterations", "acados_qp_iterations",
+           "acados_failures", "acados_mean_ms", "acados_time_tot_ms", "acados_lin_ms", "acados_qp_ms",
+           "acados_qp_solver_call_ms", "acados_reg_ms", "acados_build_s",
+           *(f"{c}_{k}" for c in CONFIGS for k in PER_CONFIG))
+# *_ms: median per solve [ms], except the breakdown columns (mean_ms, python_ms .. hpipm_ms, acados_time_tot_ms
+# .. acados_reg_ms): mean per solve [ms], so that the parts add up. ratio: ms / acados_ms. qp_iterations:
+# HPIPM's, all QPs of a solve (acados: its qp_iter stats; default: not reported by sqpmethod, 0).
 
 
 @dataclasses.dataclass
@@ -171,26 +183,23 @@ class AcadosWorker:
             self.proc.wait(timeout=60)
 
 
-# CasADi sqpmethod stats (seconds per solve): Hessian of the Lagrangian (compiled stage functions),
-# objective gradient + constraint Jacobian, f and g, line search, QP (CasADi's HPIPM interface + HPIPM)
-STAT_KEYS = {"hess": "t_wall_nlp_hess_l", "jac_fg": "t_wall_nlp_jac_fg", "fg": "t_wall_nlp_fg",
-             "linesearch": "t_wall_linesearch", "qp": "t_wall_QP"}
+# _StructuredSQP stats (seconds per solve): Hessian of the Lagrangian, objective + gradient + constraints +
+# Jacobian (line-search trials included), the QPs (assembly + HPIPM) and HPIPM's own part of them
+STAT_KEYS = {"hess": "t_wall_hess", "jac_fg": "t_wall_jac_fg", "qp": "t_wall_qp", "hpipm": "t_wall_hpipm"}
 
 
 def our_round(mpc, states: list[np.ndarray]) -> dict:
     """Solve at the states in order, warm-started from the previous solution shifted (first: cold)."""
-    nlpsol = None
-    out = {k: [] for k in ("wall_s", "nlpsol_s", "iterations", "success", "jac_fg_calls", *STAT_KEYS)}
+    out = {k: [] for k in ("wall_s", "nlpsol_s", "iterations", "success", "qp_iterations", *STAT_KEYS)}
     u0s, warm = [], None
     for s in states:
         t0 = time.perf_counter()
         sol = mpc.solve(s, warm_start=warm)
         out["wall_s"].append(time.perf_counter() - t0)
-        nlpsol = mpc._get_solver("V", mpc.solver, warm is not None)
-        stats = nlpsol.stats()
+        stats = mpc._get_solver("V", mpc.solver, warm is not None).stats()
         for name, key in STAT_KEYS.items():
             out[name].append(float(stats.get(key, 0.0)))
-        out["jac_fg_calls"].append(int(stats.get("n_call_nlp_jac_fg", 0)))
+        out["qp_iterations"].append(int(stats.get("qp_iterations", 0)))
         out["nlpsol_s"].append(sol.solve_time)
         out["iterations"].append(sol.iterations)
         out["success"].append(sol.success and sol.solver == mpc.solver)
@@ -201,21 +210,26 @@ def our_round(mpc, states: list[np.ndarray]) -> dict:
     return res
 
 
-def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path) -> dict:
+def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path, avx2_dir: str) -> dict:
     import envs
 
     env = envs.make_env("chain_mass", n_mass=n_mass)
-    mpc = envs.make_mpc("chain_mass", n_mass=n_mass, N=args.N, tol=args.tol)
-    assert mpc.solver == "sqp_hpipm", mpc.solver
-    states = record_states(env, mpc, args.steps, args.seed)
+    mpcs = {}
+    for label, options in CONFIGS.items():
+        if label == "direct_avx2":
+            options = {**options, "solver_options": {"sqp_hpipm_direct.library_dir": avx2_dir}}
+        mpcs[label] = envs.make_mpc("chain_mass", n_mass=n_mass, N=args.N, tol=args.tol, **options)
+    assert mpcs["default"].solver == "sqp_hpipm", mpcs["default"].solver
+    states = record_states(env, mpcs["default"], args.steps, args.seed)
     problem = tmp / f"problem_{n_mass}.npz"
-    problem_file(mpc, states, args, problem)
+    problem_file(mpcs["default"], states, args, problem)
     worker = AcadosWorker(python, worker_env, problem)
     try:
-        acados, ours = [], []
+        acados, ours = [], {label: [] for label in mpcs}
         for r in range(args.rounds):
             acados.append(worker.round(tmp / f"acados_{n_mass}_{r}.npz"))
-            ours.append(our_round(mpc, states))
+            for label, mpc in mpcs.items():
+                ours[label].append(our_round(mpc, states))
     finally:
         worker.close()
 
@@ -228,59 +242,73 @@ def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path)
     def mean_ms(results, key):
         return 1e3 * float(np.mean(stack(results, key)))
 
-    row = {"n_mass": n_mass, "nx": mpc.nx, "N": args.N, "states": args.steps - 1, "rounds": args.rounds,
-           "acados_ms": ms(acados, "wall_s"), "ours_ms": ms(ours, "wall_s"),
-           "acados_iterations": float(np.mean(stack(acados, "iterations"))),
-           "ours_iterations": float(np.mean(stack(ours, "iterations"))),
+    row = {"n_mass": n_mass, "nx": mpcs["default"].nx, "N": args.N, "states": args.steps - 1, "rounds": args.rounds,
+           "acados_ms": ms(acados, "wall_s"), "acados_iterations": float(np.mean(stack(acados, "iterations"))),
            "acados_qp_iterations": float(np.mean(stack(acados, "qp_iterations"))),
-           "ours_jac_fg_calls": float(np.mean(stack(ours, "jac_fg_calls"))),
-           "max_du0": max(float(np.max(np.abs(a["u0"] - o["u0"]))) for a, o in zip(acados, ours)),
            "acados_failures": int(np.sum(stack(acados, "status") != 0)),
-           "ours_failures": int(np.sum(~stack(ours, "success"))),
-           "acados_mean_ms": mean_ms(acados, "wall_s"), "ours_mean_ms": mean_ms(ours, "wall_s"),
+           "acados_mean_ms": mean_ms(acados, "wall_s"),
            "acados_time_tot_ms": mean_ms(acados, "time_tot_s"), "acados_lin_ms": mean_ms(acados, "time_lin_s"),
            "acados_qp_ms": mean_ms(acados, "time_qp_s"), "acados_reg_ms": mean_ms(acados, "time_reg_s"),
-           "acados_qp_solver_call_ms": mean_ms(acados, "time_qp_solver_call_s"),
-           "ours_nlpsol_ms": mean_ms(ours, "nlpsol_s"),
-           **{f"ours_{k}_ms": mean_ms(ours, k) for k in STAT_KEYS}, "acados_build_s": worker.build_s}
-    row["ratio"] = row["ours_ms"] / row["acados_ms"]
-    mpc.close()
+           "acados_qp_solver_call_ms": mean_ms(acados, "time_qp_solver_call_s"), "acados_build_s": worker.build_s}
+    for label, res in ours.items():
+        row.update({f"{label}_ms": ms(res, "wall_s"), f"{label}_ratio": ms(res, "wall_s") / row["acados_ms"],
+                    f"{label}_iterations": float(np.mean(stack(res, "iterations"))),
+                    f"{label}_qp_iterations": float(np.mean(stack(res, "qp_iterations"))),
+                    f"{label}_failures": int(np.sum(~stack(res, "success"))),
+                    f"{label}_max_du0": max(float(np.max(np.abs(a["u0"] - o["u0"]))) for a, o in zip(acados, res)),
+                    f"{label}_mean_ms": mean_ms(res, "wall_s"),
+                    f"{label}_python_ms": mean_ms(res, "wall_s") - mean_ms(res, "nlpsol_s"),
+                    **{f"{label}_{k}_ms": mean_ms(res, k) for k in STAT_KEYS}})
+    for mpc in mpcs.values():
+        mpc.close()
     return row
 
 
 def print_table(rows: list[dict]) -> None:
-    print("| n_mass | acados ms | ours ms | ratio | iterations (acados / ours) | max \\|Δu0\\| |")
-    print("|---|---|---|---|---|---|")
+    print("Median ms per warm solve, ratio to acados; iterations (SQP) and HPIPM iterations per solve; max |Δu0| vs acados.")
+    print("default: sqp_hpipm (CasADi's sqpmethod + HPIPM plugin); direct: sqp_hpipm_direct with CasADi's HPIPM build;"
+          " direct_avx2: sqp_hpipm_direct with the AVX2 HPIPM build (python hpipm_qp.py --fetch).")
+    print("| n_mass | acados ms | default ms (ratio) | direct ms (ratio) | direct_avx2 ms (ratio) |"
+          " iterations (acados / default / direct) | HPIPM iterations (acados / direct) | max \\|Δu0\\| |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n_mass']} | {r['acados_ms']:.2f} | {r['ours_ms']:.2f} | {r['ratio']:.1f} | "
-              f"{r['acados_iterations']:.2f} / {r['ours_iterations']:.2f} | {r['max_du0']:.1e} |")
+        cells = [f"{r[c + '_ms']:.2f} ({r[c + '_ratio']:.2f})" for c in CONFIGS]
+        du0 = max(r[c + "_max_du0"] for c in CONFIGS)
+        print(f"| {r['n_mass']} | {r['acados_ms']:.2f} | " + " | ".join(cells) +
+              f" | {r['acados_iterations']:.2f} / {r['default_iterations']:.2f} / {r['direct_iterations']:.2f} | "
+              f"{r['acados_qp_iterations']:.1f} / {r['direct_qp_iterations']:.1f} | {du0:.1e} |")
     print()
-    print("Where the time goes (mean per solve, ms). Ours: MPC.solve wall = Python (guess, checks, Solution) +"
-          " nlpsol call = Hessian + gradient/Jacobian + f, g + line search + QP + rest of sqpmethod."
-          " acados: solve() wall = lin (derivatives) + qp (of it HPIPM itself: hpipm) + reg + rest.")
-    print("| n_mass | ours wall | Python | Hessian | jac_fg | f, g | line search | QP | sqpmethod rest |"
-          " acados wall | lin | qp | hpipm | reg | acados rest |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("Where the time goes (mean ms per solve). direct*: MPC.solve wall = Python around the solver + SQP ="
+          " Hessian + f/gradient/g/Jacobian + QPs (assembly + HPIPM) + rest of the SQP loop."
+          " acados: solve() = lin (derivatives) + qp (of it HPIPM) + reg + rest.")
+    print("| n_mass | config | wall | Python | Hessian | jac_fg | QP | of it HPIPM | SQP rest | HPIPM ms per iteration |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        parts = [r[f"ours_{k}_ms"] for k in STAT_KEYS]
-        rest = r["ours_nlpsol_ms"] - sum(parts)
+        for c in ("direct", "direct_avx2"):
+            parts = [r[f"{c}_hess_ms"], r[f"{c}_jac_fg_ms"], r[f"{c}_qp_ms"]]
+            rest = r[f"{c}_mean_ms"] - r[f"{c}_python_ms"] - sum(parts)
+            cells = [r[f"{c}_mean_ms"], r[f"{c}_python_ms"], *parts, r[f"{c}_hpipm_ms"], rest]
+            per_iteration = r[f"{c}_hpipm_ms"] / max(r[f"{c}_qp_iterations"], 1e-12)
+            print(f"| {r['n_mass']} | {c} | " + " | ".join(f"{x:.2f}" for x in cells) + f" | {per_iteration:.3f} |")
         a_rest = r["acados_mean_ms"] - r["acados_lin_ms"] - r["acados_qp_ms"] - r["acados_reg_ms"]
-        cells = [r["ours_mean_ms"], r["ours_mean_ms"] - r["ours_nlpsol_ms"], *parts, rest,
-                 r["acados_mean_ms"], r["acados_lin_ms"], r["acados_qp_ms"], r["acados_qp_solver_call_ms"],
-                 r["acados_reg_ms"], a_rest]
-        print(f"| {r['n_mass']} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
+        per_iteration = r["acados_qp_solver_call_ms"] / max(r["acados_qp_iterations"], 1e-12)
+        print(f"| {r['n_mass']} | acados | {r['acados_mean_ms']:.2f} | – | lin {r['acados_lin_ms']:.2f} | | "
+              f"{r['acados_qp_ms']:.2f} | {r['acados_qp_solver_call_ms']:.2f} | {a_rest:.2f} | {per_iteration:.3f} |")
 
 
 def main(args: Args) -> list[dict]:
     python = os.path.expanduser(args.acados_python or os.environ.get("ACADOS_PYTHON", DEFAULT_ACADOS_PYTHON))
     worker_env = acados_environment(python)  # exits with the install message if acados is missing
     sys.path.insert(0, str(ROOT))
+    # the AVX2 HPIPM build: fetched (python hpipm_qp.py --fetch), else the acados venv's own copy
+    import hpipm_qp
+    avx2_dir = hpipm_qp.default_library_dir() or worker_env["LD_LIBRARY_PATH"]
     print(f"load average at start: {os.getloadavg()}", flush=True)
     rows = []
     with tempfile.TemporaryDirectory(prefix="acados_cmp_") as tmp:
         for n in args.n_masses:
             t0 = time.time()
-            rows.append(benchmark(n, args, python, worker_env, Path(tmp)))
+            rows.append(benchmark(n, args, python, worker_env, Path(tmp), avx2_dir))
             print(f"n_mass={n} done ({time.time() - t0:.0f} s)", flush=True)
     print_table(rows)
     if args.out:

@@ -350,11 +350,12 @@ def test_linear_system_env_is_a_valid_seeded_gymnasium_env():
     assert not np.allclose(env.step(np.array([0.1]))[0], trajectories[0][1])
 
 
-@pytest.mark.parametrize("solver,jit", [("sqp_hpipm", False), ("ipopt", True), ("sqp_hpipm", True)])
+@pytest.mark.parametrize("solver,jit", [("sqp_hpipm", False), ("ipopt", True), ("sqp_hpipm", True),
+                                        ("sqp_hpipm_direct", True)])
 def test_fast_options_derivatives_match_finite_differences(solver, jit):
-    """The structured SQP and the compiled stage functions give the same, correct derivatives."""
-    # sqp_hpipm takes no terminal constraints, so it gets the chain without the floor
-    case = "input_bound" if solver == "sqp_hpipm" else "floor_and_input_bound"
+    """The structured SQPs and the compiled stage functions give the same, correct derivatives."""
+    # the SQPs take no terminal constraints, so they get the chain without the floor
+    case = "input_bound" if solver.startswith("sqp_hpipm") else "floor_and_input_bound"
     z_min, offset, expected = CHAIN_CASES[case]
     mpc = envs.make_mpc("chain_mass", n_mass=3, N=10, learn=("Q", "R", "k"), z_min=z_min,
                         tol=SOLVER_TOL, solver=solver, jit=jit, fallback=False)
@@ -364,6 +365,7 @@ def test_fast_options_derivatives_match_finite_differences(solver, jit):
     check_all_derivatives(linear, s, theta, expected)
 
 
-def test_sqp_hpipm_rejects_terminal_constraints():
-    with pytest.raises(ValueError, match="'sqp_hpipm' does not support terminal constraints"):
-        envs.make_mpc("chain_mass", n_mass=3, N=10, z_min=CHAIN_FLOOR_M, solver="sqp_hpipm")
+@pytest.mark.parametrize("solver", ["sqp_hpipm", "sqp_hpipm_direct"])
+def test_sqp_hpipm_rejects_terminal_constraints(solver):
+    with pytest.raises(ValueError, match=f"'{solver}' does not support terminal constraints"):
+        envs.make_mpc("chain_mass", n_mass=3, N=10, z_min=CHAIN_FLOOR_M, solver=solver)
