@@ -241,6 +241,7 @@ class OcpQp:
         self._status, self._iter = ctypes.c_int(0), ctypes.c_int(0)
         self._nbu, self._nbx, self._ng = nbu, nbx, ng
         self._masks_pending: dict[str, np.ndarray] = {}
+        self.masks: dict[str, np.ndarray] = {}  # every mask set so far, by bound name (lbu, ubu, ...)
 
     def set_masks(self, **masks: np.ndarray) -> None:
         """Masks (1 keep, 0 drop) of lbu, ubu, lbx, ubx, lg, ug: all stages back to back, as the
@@ -253,6 +254,7 @@ class OcpQp:
             if mask.size != counts[name].sum():
                 raise ValueError(f"{key} has {mask.size} entries, expected {counts[name].sum()}")
             self._masks_pending[name] = mask
+            self.masks[name] = mask
 
     def _apply_masks(self) -> None:
         for name, mask in self._masks_pending.items():

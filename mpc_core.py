@@ -1443,7 +1443,8 @@ class _StructuredSQP:
         sel = np.flatnonzero(~in_x[hi] & in_x[hj])  # S_k: rows u, columns x (the mirror entries are implied)
         add("S", off["S"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
         colind, rowind = (np.asarray(a, np.int32) for a in jac_sp.get_ccs())
-        self._jac = sp.csc_matrix((self.jac_fg.outputs[3], rowind, colind), shape=(prob.ng, prob.nw))  # shares memory
+        # Jᵀ as CSR: the same three arrays as J in CasADi's column-major storage (shares the output buffer)
+        self._jac_t = sp.csr_matrix((self.jac_fg.outputs[3], rowind, colind), shape=(prob.nw, prob.ng))
         # masks of the infinite sides of the boxes and general rows
         qp_masks = {}
         lbw_box, ubw_box = prob.lbw[self.w_of_box], prob.ubw[self.w_of_box]
@@ -1496,7 +1497,7 @@ class _StructuredSQP:
             status = "Non_finite_at_initial_point"
         while status == "unknown":
             viol = infeasibility(w)
-            du = np.max(np.abs(grad + self._jac.T @ lam_g + lam_x), initial=0.0)
+            du = np.max(np.abs(grad + self._jac_t @ lam_g + lam_x), initial=0.0)
             if np.max(viol, initial=0.0) <= self.tol and du <= self.tol:
                 status, success = "Solve_Succeeded", True
                 break

@@ -102,7 +102,7 @@ def benchmark_problem(name: str, kwargs: dict, args: Args, rng: np.random.Genera
     mpc = envs.make_mpc(name, N=args.N, jit=False, **kwargs)  # one MPC per jit setting; mpc.solver selects the solver
     mpc_jit = envs.make_mpc(name, N=args.N, jit=True, **kwargs) if args.jit else None
     variants = [(s, mpc) for s in args.solvers]
-    variants += [(s, mpc_jit) for s in args.solvers if args.jit and s in ("ipopt", "sqp_hpipm")]
+    variants += [(s, mpc_jit) for s in args.solvers if args.jit and s in ("ipopt", "sqp_hpipm", "sqp_hpipm_direct")]
     mpc.solver = "ipopt"
     states = record_states(env, mpc, args.steps, args.seed)
     theta0 = mpc.theta
