@@ -1328,13 +1328,16 @@ class _StructuredSQP:
     """Exact-Hessian SQP whose QPs HPIPM solves by its Riccati-based interior point method,
     called directly (hpipm_qp) instead of through CasADi's conic interface.
 
-    Why not CasADi's sqpmethod + 'hpipm' plugin: that interface puts a box on every variable
-    (±1e8 for an infinite bound) and builds HPIPM's workspace on every call; on chain_mass
-    (n_mass 5, N 40) its QPs took 8.7 ms per solve where acados' took 1.8. Here the QP has
-    boxes only where the NLP has finite bounds (x_0 = s and u_0 = a become boxes), every
-    workspace is allocated once, and the QP data are scattered from the compiled stage-wise
-    Jacobian and Hessian (`_StageKKT.jac_fg_function`, `hessian_function`) by precomputed
-    index maps.
+    Against CasADi's sqpmethod + 'hpipm' plugin (solver "sqp_hpipm"): that interface puts a box
+    on every variable (±1e8 for an infinite bound) and builds HPIPM's workspace on every call.
+    Here the QP has boxes only where the NLP has finite bounds (x_0 = s and u_0 = a become
+    boxes), every workspace is allocated once, the QP data are scattered from the compiled
+    stage-wise Jacobian and Hessian (`_StageKKT.jac_fg_function`, `hessian_function`) by
+    precomputed index maps, and the HPIPM build can be chosen (hpipm_qp: CasADi's generic one
+    or an AVX2 one, 2.4-3.2x faster per iteration). The loop runs in Python and holds the GIL
+    between its calls: slower than sqp_hpipm for small stages and in threads (README, "Forward
+    solves against acados"). No Hessian regularization: an indefinite Hessian makes HPIPM fail
+    and the MPC falls back to IPOPT.
 
     Stage k of the QP: HPIPM state x_k, HPIPM input [u_k; σ_k]; the steps d = w⁺ - w are the
     unknowns. Iteration (as CasADi's sqpmethod): stop when the primal infeasibility and the
