@@ -5,7 +5,8 @@ random cotangent v, which gives vᵀ∂π/∂θ and vᵀ∂π/∂s per sample. S
 in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each configuration is
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
-    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm + threads
+    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct (each
+                        also on threads)
     chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads
 
 and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
@@ -76,7 +77,8 @@ def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, 
 
 def main(args: Args) -> list[dict]:
     configs = [("linear_system", "ipopt", None, 1), ("linear_system", "sqp_hpipm", None, 1),
-               ("linear_system", "sqp_hpipm", None, args.workers), ("linear_system", "sqp_hpipm", False, 1),
+               ("linear_system", "sqp_hpipm", None, args.workers), ("linear_system", "sqp_hpipm_direct", None, 1),
+               ("linear_system", "sqp_hpipm_direct", None, args.workers), ("linear_system", "sqp_hpipm", False, 1),
                ("chain_mass", "sqp_hpipm", None, 1), ("chain_mass", "sqp_hpipm", None, args.workers),
                ("chain_mass", "sqp_hpipm", False, 1)]
     batches, layers = {}, {}
@@ -103,10 +105,10 @@ def main(args: Args) -> list[dict]:
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "target": TARGETS[task]})
     for mpc in layers.values():
         mpc.close()
-    print(f"{'task':14s} {'solver':10s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
+    print(f"{'task':14s} {'solver':16s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
           f"{'failed':>6s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
-        print(f"{r['task']:14s} {r['solver']:10s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
+        print(f"{r['task']:14s} {r['solver']:16s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d}")
     for task, target in TARGETS.items():
         best = max(r["samples_per_s"] for r in rows if r["task"] == task)
