@@ -77,3 +77,19 @@ def test_vector_env_speed_smallest(tmp_path):
     sps = {(r["quantity"], r["num_envs"]): r["value"] for r in rows if r["section"] == "SPS"}
     assert {q for q, _ in sps} == {"collecting", "critic warm-up", "MPC actor updates", "all"}
     assert all(v > 0 for v in sps.values())
+
+
+def test_sqp_hpipm_builds_smallest(tmp_path):
+    from benchmarks import sqp_hpipm_builds
+    out = tmp_path / "builds.csv"
+    rows = sqp_hpipm_builds.main(sqp_hpipm_builds.Args(qp_n_masses=(3,), batch=4, repeats=1, out=str(out)))
+    qp = next(r for r in rows if r["part"] == "one_qp")
+    assert qp["casadi_status"] == 0 and qp["casadi_iterations"] > 0 and qp["casadi_ms"] > 0
+    if "avx2_ms" in qp:  # the same QP, the same iterations and solution on the AVX2 build
+        assert qp["avx2_iterations"] == qp["casadi_iterations"] and qp["max_difference"] < 1e-10
+    batch = [r for r in rows if r["part"] == "batch"]
+    assert {(r["solver"].split(" ")[0], r["workers"]) for r in batch} >= {
+        ("sqp_hpipm", 1), ("sqp_hpipm", 2), ("sqp_hpipm_direct", 1), ("sqp_hpipm_direct", 2)}
+    assert all(r["ms_per_solve"] > 0 for r in batch)
+    header, table = read_csv(out)
+    assert len(table) == len(rows) and "ms_per_solve" in header
