@@ -38,7 +38,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import json
 import subprocess
@@ -312,12 +311,8 @@ def main(args: Args) -> list[dict]:
             print(f"n_mass={n} done ({time.time() - t0:.0f} s)", flush=True)
     print_table(rows)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            for r in rows:
-                writer.writerow({c: (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]) for c in COLUMNS})
+        from benchmarks import write_csv
+        write_csv(args.out, COLUMNS, rows, ".6g")
     return rows
 
 

@@ -21,7 +21,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -32,6 +31,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 from envs import linear_system  # noqa: E402
 from mpc_core import MPCLayer  # noqa: E402
@@ -116,11 +116,7 @@ def main(args: Args) -> list[dict]:
         print(f"{task}: best {best:.0f} samples/s ({best / base:.1f}x the jit=False baseline), target {target:.0f}: "
               f"{'met' if best >= target else 'NOT met'}")
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
+        write_csv(args.out, COLUMNS, rows)
     return rows
 
 

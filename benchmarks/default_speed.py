@@ -22,7 +22,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import json
 import shutil
@@ -37,6 +36,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 import mpc_core  # noqa: E402
 
@@ -165,14 +165,7 @@ def main(args: Args) -> list[dict]:
     print(f"(n_mass={args.n_mass}, N={args.N}, {args.steps} closed-loop steps, medians; solver {mpc.solver}; "
           f"load average {os.getloadavg()[0]:.2f})")
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with out.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows([{c: (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]) for c in COLUMNS}
-                              for r in rows])
-        print(f"wrote {out}")
+        print(f"wrote {write_csv(args.out, COLUMNS, rows, '.6g')}")
     return rows
 
 

@@ -62,7 +62,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -73,6 +72,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv as write_rows  # noqa: E402
 import envs  # noqa: E402
 import mpc_td3  # noqa: E402  (the TD3 defaults: tolerance, noise; the tasks' defaults: envs.rl_defaults)
 from envs import chain_mass, linear_system  # noqa: E402
@@ -411,13 +411,7 @@ def print_table(summary: Sequence[dict[str, Any]]) -> None:
 
 
 def write_csv(rows: Sequence[dict[str, Any]], path: str) -> None:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows([{c: (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]) for c in COLUMNS} for r in rows])
-    print(f"wrote {out}")
+    print(f"wrote {write_rows(path, COLUMNS, rows, '.6g')}")
 
 
 def main(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

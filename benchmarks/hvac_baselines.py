@@ -14,7 +14,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -24,6 +23,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 from envs import hvac  # noqa: E402
 
@@ -78,12 +78,7 @@ def main(args: Args) -> list[dict]:
         returns = [r["return_eur"] for r in rows if r["policy"] == policy]
         print(f"{policy}: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} € over {len(returns)} seeds")
     if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
-        print(f"wrote {args.out}")
+        print(f"wrote {write_csv(args.out, COLUMNS, rows)}")
     return rows
 
 

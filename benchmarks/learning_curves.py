@@ -330,11 +330,8 @@ def wall_times(out_dir: str, trials: list[Trial]) -> dict[tuple[str, str], list[
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows({k: row[k] for k in COLUMNS} for row in rows)
+    from benchmarks import write_csv as write_rows
+    write_rows(path, COLUMNS, rows)
 
 
 def curves(rows: list[dict], task: str, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

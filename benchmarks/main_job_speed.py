@@ -19,7 +19,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import re
 import shutil
@@ -109,12 +108,8 @@ def main(args: Args) -> list[dict]:
                   f"({old['process_s']:.0f} s -> {new['process_s']:.0f} s); eval return {old['eval_return']:.4f} -> "
                   f"{new['eval_return']:.4f}")
     if args.out:
-        out = REPO / args.out
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
+        from benchmarks import write_csv
+        write_csv(REPO / args.out, COLUMNS, rows)
     return rows
 
 

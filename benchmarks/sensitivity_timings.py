@@ -30,7 +30,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -42,6 +41,7 @@ import scipy.sparse.linalg as spla
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 from benchmarks.kkt_baselines import reduced_kkt as textbook_kkt  # noqa: E402
 
@@ -257,12 +257,7 @@ def main(args: Args) -> tuple[list[dict], list[dict]]:
         print(f"n_mass={n_mass} done ({time.time() - t_start:.0f} s)", flush=True)
     print_table(rows, diffs, args)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with out.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows([{c: (r[c] if c == "n" else f"{r[c]:.6g}") for c in COLUMNS} for r in rows])
+        out = write_csv(args.out, COLUMNS, rows, ".6g")
         if args.plot:
             plot(rows, out.with_suffix(".png"))
         print(f"wrote {out}")

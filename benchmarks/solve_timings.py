@@ -24,7 +24,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -35,6 +34,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 import mpc_core  # noqa: E402
 
@@ -203,14 +203,7 @@ def main(args: Args) -> list[dict]:
             for line in robustness(name, kwargs, args):
                 print(line, flush=True)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with out.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows([{c: (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]) for c in COLUMNS}
-                              for r in rows])
-        print(f"wrote {out}")
+        print(f"wrote {write_csv(args.out, COLUMNS, rows, '.6g')}")
     print(f"load average at end: {os.getloadavg()}; total wall time {time.time() - t_start:.0f} s")
     return rows
 

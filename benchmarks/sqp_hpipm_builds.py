@@ -16,7 +16,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import time
@@ -26,6 +25,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 import hpipm_qp  # noqa: E402
 
@@ -123,12 +123,7 @@ def main(args: Args) -> list[dict]:
         print(f"| {label} | {one:.2f} | {two:.2f} |")
     rows += batch_rows
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        columns = list(dict.fromkeys(k for r in rows for k in r))
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
+        write_csv(args.out, list(dict.fromkeys(k for r in rows for k in r)), rows)
     return rows
 
 

@@ -38,7 +38,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import contextlib
-import csv
 import dataclasses
 import io
 import json
@@ -185,12 +184,8 @@ def main(args: Args) -> list[dict]:
         print(f"N={N} done", flush=True)
     print_table(rows)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            for r in rows:
-                writer.writerow({c: (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]) for c in COLUMNS})
+        from benchmarks import write_csv
+        write_csv(args.out, COLUMNS, rows, ".6g")
     print(f"load average at end: {os.getloadavg()}", flush=True)
     return rows
 

@@ -22,7 +22,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import csv
 import dataclasses
 import sys
 import tempfile
@@ -35,6 +34,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv  # noqa: E402
 import mpc_td3  # noqa: E402
 import training_support  # noqa: E402
 
@@ -229,12 +229,7 @@ def main(args: Args) -> list[dict]:
     print(f"\n1e6 transitions of {args.env}: {gb:.2f} GB (target ≤ {TARGET_GB} GB); runs of {args.total_timesteps} "
           f"transitions, updates from {args.learning_starts}, the MPC actor's from {args.actor_starts}")
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
-        print(f"wrote {args.out}")
+        print(f"wrote {write_csv(args.out, COLUMNS, rows)}")
     return rows
 
 
