@@ -83,7 +83,7 @@ class Args:
     """MPC horizon N (None: the task's RL_DEFAULTS.horizon)"""
     learn: tuple[str, ...] | None = None
     """learnable θ groups passed to envs.make_mpc (None: the task's RL_DEFAULTS.learn)"""
-    solver: Literal["ipopt", "fatrop", "sqp_hpipm"] | None = None
+    solver: Literal["ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct"] | None = None
     """NLP solver of the MPC (None: the task's RL_DEFAULTS.solver, else its make_mpc's)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
