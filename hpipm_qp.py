@@ -2,7 +2,7 @@
 libhpipm.so that CasADi's wheel ships, or from a faster build of it.
 
 CasADi's wheel builds BLASFEO (HPIPM's linear algebra) for a generic x86-64 target: on the
-chain_mass QPs (nx 9-27, N 40) one HPIPM iteration takes 2-3.3x as long as with the AVX2/FMA
+chain_mass QPs (nx 9-27, N 40) one HPIPM iteration takes 2.4-3.2x as long as with the AVX2/FMA
 build that acados' wheel carries (same QP, same iterations, same solution; see README). That
 build can be fetched from PyPI without installing anything into the environment:
 

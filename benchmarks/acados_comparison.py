@@ -49,6 +49,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from benchmarks import write_csv  # noqa: E402
 WORKER = Path(__file__).resolve().with_name("_acados_worker.py")
 DEFAULT_ACADOS_PYTHON = os.path.expanduser("~/.venvs/acados/bin/python")
 INSTALL_MESSAGE = """acados not found (interpreter: {python}).
@@ -311,7 +313,6 @@ def main(args: Args) -> list[dict]:
             print(f"n_mass={n} done ({time.time() - t0:.0f} s)", flush=True)
     print_table(rows)
     if args.out:
-        from benchmarks import write_csv
         write_csv(args.out, COLUMNS, rows, ".6g")
     return rows
 

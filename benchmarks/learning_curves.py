@@ -51,6 +51,9 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import write_csv as write_rows  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT_DIR = ROOT / "benchmarks" / "results" / "learning_curves"
 RUNS_DIR = ROOT / "runs" / "learning_curves"  # TensorBoard logs of the trials (not committed)
@@ -330,7 +333,6 @@ def wall_times(out_dir: str, trials: list[Trial]) -> dict[tuple[str, str], list[
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    from benchmarks import write_csv as write_rows
     write_rows(path, COLUMNS, rows)
 
 

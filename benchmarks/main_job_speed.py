@@ -31,6 +31,8 @@ from pathlib import Path
 import tyro
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from benchmarks import write_csv  # noqa: E402
 COLUMNS = ("revision", "seed", "process_s", "loop_s", "eval_return", "untrained_return", "failures", "ms_per_step")
 SUMMARY = re.compile(r"eval return (?P<ret>-?[\d.]+) \(untrained (?P<untrained>-?[\d.]+)\).*?MPC failures (?P<fail>\d+/\d+)"
                      r".*?wall time (?P<wall>\d+) s; ms per step: (?P<split>.*)$", re.MULTILINE)
@@ -108,7 +110,6 @@ def main(args: Args) -> list[dict]:
                   f"({old['process_s']:.0f} s -> {new['process_s']:.0f} s); eval return {old['eval_return']:.4f} -> "
                   f"{new['eval_return']:.4f}")
     if args.out:
-        from benchmarks import write_csv
         write_csv(REPO / args.out, COLUMNS, rows)
     return rows
 

@@ -50,6 +50,8 @@ from typing import Literal
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from benchmarks import write_csv  # noqa: E402
 WORKER = Path(__file__).resolve().with_name("_mpcrl_worker.py")
 DEFAULT_PEER_PYTHON = "~/.venvs/mpcrl/bin/python"
 INSTALL_MESSAGE = """mpcrl peer not found (interpreter: {python}): skipping the peer, measuring ours only.
@@ -184,7 +186,6 @@ def main(args: Args) -> list[dict]:
         print(f"N={N} done", flush=True)
     print_table(rows)
     if args.out:
-        from benchmarks import write_csv
         write_csv(args.out, COLUMNS, rows, ".6g")
     print(f"load average at end: {os.getloadavg()}", flush=True)
     return rows
