@@ -38,10 +38,11 @@ from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
-import hpipm_qp
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
+
+import hpipm_qp
 
 SOLVERS = ("ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct")  # names accepted by MPC(..., solver=...)
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
