@@ -26,7 +26,6 @@ from collections import defaultdict
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -37,7 +36,7 @@ from torch.utils.tensorboard import SummaryWriter
 import envs
 from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
 from mpc_core import MPCLayer
-from training_support import PhaseProgress, ReplayableEnv, ReplayBuffer
+from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
@@ -153,20 +152,6 @@ def with_task_defaults(args: Args) -> Args:
 def make_env(args: Args):
     env_kwargs, _ = envs.parse_options(args.env, args.env_kwargs)
     return envs.make_env(args.env, **env_kwargs)
-
-
-def make_training_env(args: Args, index: int, in_worker: bool):
-    if in_worker:  # Ctrl-C reaches the whole process group: the main process stops the run (stop_on_signals)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return ReplayableEnv(make_env(args), index, args.seed)
-
-
-def make_envs(args: Args):
-    """The K training envs as one gymnasium vector env (next-step autoreset: the step after an
-    episode's end resets that env, its action is ignored)."""
-    fns = [lambda i=i: make_training_env(args, i, in_worker=args.async_envs) for i in range(args.num_envs)]
-    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
-    return vector_env(fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
 def make_mpc(args: Args):
@@ -460,20 +445,6 @@ def validate(args: Args):
               f"updated, the run evaluates its initial policy", file=sys.stderr)
 
 
-def training_phases(args: Args, actor_starts: int, is_mpc: bool) -> list[tuple[str, int, int]]:
-    """(name, first step, last step + 1): the updates start at steps > learning_starts, the actor's
-    at steps > actor_starts (the MLP actor's at learning_starts)."""
-    end = args.total_timesteps
-    learning, acting = min(args.learning_starts + 1, end), min(actor_starts + 1, end)
-    return [("collecting" if is_mpc else "random actions", 0, learning), ("critic warm-up", learning, acting),
-            ("MPC actor updates" if is_mpc else "actor updates", acting, end)]
-
-
-def any_multiple(step: int, n: int, every: int) -> bool:
-    """True if one of the steps step, ..., step + n - 1 is a multiple of `every`."""
-    return (step + n - 1) // every * every >= step
-
-
 def main(args: Args, stop_after: int | None = None):
     """Trains (or --eval-model evaluates, --resume continues a run). stop_after: a test hook, the
     run stops after this many env steps (or the vector step that reaches them) as on SIGINT."""
@@ -495,7 +466,8 @@ def main(args: Args, stop_after: int | None = None):
 
     # env setup
     try:
-        train_envs, eval_env = make_envs(args), make_env(args)
+        train_envs = make_training_envs(lambda: make_env(args), args.num_envs, args.seed, args.async_envs)
+        eval_env = make_env(args)
     except ValueError as e:  # a task option that the env rejects
         raise SystemExit(f"error: --env-kwargs: {e}") from None
     K = args.num_envs
@@ -599,7 +571,7 @@ def main(args: Args, stop_after: int | None = None):
     # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
     checkpoint_path, evaluations_path = f"{run_dir}/checkpoint.cleanrl_model", f"{run_dir}/evaluations.csv"
     stop, global_step = stop_on_signals(), start_step
-    progress = PhaseProgress(run_name, training_phases(args, actor_starts, is_mpc))
+    progress = PhaseProgress(run_name, training_phases(args.total_timesteps, args.learning_starts, actor_starts, is_mpc))
     progress.set_postfix(eval=f"{eval_return:.4g}")
     midpoint = (action_low + action_high) / 2.0  # the action of the envs that reset (ignored)
     while global_step < args.total_timesteps:

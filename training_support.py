@@ -1,9 +1,12 @@
 """What mpc_td3.py and mpc_ddpg.py share besides the algorithm: the replay buffer with the MPC
-actor's warm starts, the training env that --resume can rebuild (ReplayableEnv, replay_env), and
-the progress bars, one per training phase."""
+actor's warm starts, the training envs that --resume can rebuild (ReplayableEnv, replay_env,
+make_training_envs), and the progress bars, one per training phase (training_phases)."""
 
+import functools
+import signal
 import time
 from collections import defaultdict
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -46,6 +49,37 @@ class ReplayableEnv(gym.Wrapper):
         self.episode_rng, self.episode_actions, self.reset_at_next_step = episode_rng, [np.array(a) for a in actions], ended
         return obs
 
+
+
+def _training_env(make_env: Callable[[], gym.Env], index: int, seed: int, in_worker: bool) -> ReplayableEnv:
+    if in_worker:  # Ctrl-C reaches the whole process group: the main process stops the run (stop_on_signals)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return ReplayableEnv(make_env(), index, seed)
+
+
+def make_training_envs(make_env: Callable[[], gym.Env], num_envs: int, seed: int,
+                       async_envs: bool) -> gym.vector.VectorEnv:
+    """The num_envs training envs (each `make_env()` in a ReplayableEnv) as one gymnasium vector env
+    with next-step autoreset (the step after an episode's end resets that env, its action is
+    ignored); async_envs: each env in a process of its own (AsyncVectorEnv), else in turn."""
+    fns = [functools.partial(_training_env, make_env, i, seed, async_envs) for i in range(num_envs)]
+    vector_env = gym.vector.AsyncVectorEnv if async_envs else gym.vector.SyncVectorEnv
+    return vector_env(fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+
+def training_phases(total_timesteps: int, learning_starts: int, actor_starts: int,
+                    is_mpc: bool) -> list[tuple[str, int, int]]:
+    """(name, first step, last step + 1): the updates start at steps > learning_starts, the actor's
+    at steps > actor_starts (the MLP actor's at learning_starts)."""
+    end = total_timesteps
+    learning, acting = min(learning_starts + 1, end), min(actor_starts + 1, end)
+    return [("collecting" if is_mpc else "random actions", 0, learning), ("critic warm-up", learning, acting),
+            ("MPC actor updates" if is_mpc else "actor updates", acting, end)]
+
+
+def any_multiple(step: int, n: int, every: int) -> bool:
+    """True if one of the steps step, ..., step + n - 1 is a multiple of `every`."""
+    return (step + n - 1) // every * every >= step
 
 class ReplayBuffer:
     """Transitions (s, a, r, s', done) and the MPC actor's warm starts at s (for the actor update)
