@@ -1498,8 +1498,9 @@ class _StructuredSQP:
         status, success, iterations, qp_iterations, sigma = "unknown", False, 0, 0, 0.0
         if not evaluate(w):
             status = "Non_finite_at_initial_point"
-        while status == "unknown":
+        else:
             viol = infeasibility(w)
+        while status == "unknown":
             du = np.max(np.abs(grad + self._jac_t @ lam_g + lam_x), initial=0.0)
             if np.max(viol, initial=0.0) <= self.tol and du <= self.tol:
                 status, success = "Solve_Succeeded", True
@@ -1554,8 +1555,10 @@ class _StructuredSQP:
             alpha = 1.0
             trial = 0
             while True:  # Armijo trials; a trial point where f or g is not finite does not count
-                finite = evaluate(w + alpha * step)
-                if finite and f_out[0] + sigma * infeasibility(w + alpha * step).sum() <= phi0 + self.ARMIJO * alpha * slope:
+                trial_w = w + alpha * step
+                finite = evaluate(trial_w)
+                trial_viol = infeasibility(trial_w) if finite else None
+                if finite and f_out[0] + sigma * trial_viol.sum() <= phi0 + self.ARMIJO * alpha * slope:
                     break
                 trial += finite
                 if trial >= self.MAX_LINE_SEARCH and finite or alpha < self.MIN_STEP:
@@ -1564,7 +1567,7 @@ class _StructuredSQP:
             if not finite:
                 status = "Non_finite_step"
                 break
-            w += alpha * step
+            w, viol = trial_w, trial_viol  # f, ∇f, g and the Jacobian are already those at trial_w
             lam_g += alpha * (lam_g_qp - lam_g)
             lam_x += alpha * (lam_x_qp - lam_x)
         total = time.perf_counter() - t_start
