@@ -659,6 +659,8 @@ def main(args: Args, stop_after: int | None = None):
                     else:
                         next_state_actions = target_actor(data_next_obs, warm_starts=rb.warm_starts("next_sol", rows))
                         valid_targets = target_actor.last_success
+                        if is_mpc:  # the newest solutions start these rows' next solves
+                            rb.refresh_warm_starts("next_sol", rows, actor.layer.last_solutions)
                     qf1_next_target = qf1_target(data_next_obs, next_state_actions)
                     next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
                 t1 = time.perf_counter()
@@ -681,6 +683,8 @@ def main(args: Args, stop_after: int | None = None):
                         t0 = time.perf_counter()
                         actor_actions = actor(data_obs, warm_starts=rb.warm_starts("sol", rows))
                         valid = actor.last_success
+                        if is_mpc:
+                            rb.refresh_warm_starts("sol", rows, actor.layer.last_solutions)
                         t1 = time.perf_counter()
                         # samples whose MPC solve failed are masked out of the actor loss
                         actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)

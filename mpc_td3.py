@@ -679,6 +679,8 @@ def main(args: Args, stop_after: int | None = None):
                     else:
                         next_actions = target_actor(data_next_obs, warm_starts=rb.warm_starts("next_sol", rows))
                         valid_targets = target_actor.last_success
+                        if is_mpc:  # the newest solutions start these rows' next solves
+                            rb.refresh_warm_starts("next_sol", rows, actor.layer.last_solutions)
                     next_state_actions = (next_actions + clipped_noise).clamp(
                         torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
                     )
@@ -709,6 +711,8 @@ def main(args: Args, stop_after: int | None = None):
                         t0 = time.perf_counter()
                         actor_actions = actor(data_obs, warm_starts=rb.warm_starts("sol", rows))
                         valid = actor.last_success
+                        if is_mpc:
+                            rb.refresh_warm_starts("sol", rows, actor.layer.last_solutions)
                         t1 = time.perf_counter()
                         # samples whose MPC solve failed are masked out of the actor loss
                         actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)

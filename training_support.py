@@ -89,7 +89,10 @@ class ReplayBuffer:
     point w, lam_g, lam_x (float32: a starting point needs no more), plus u0 (float64, exact) and
     success: until the actor starts, u0 at s' is the target action. warm_starts(side, rows)
     rebuilds Solutions of sampled rows only; they are warm starts, not solutions to differentiate
-    (no P)."""
+    (no P). refresh_warm_starts stores the newer solutions of sampled rows: θ moves between two
+    samples of a row, and the last solution there starts the next solve closer than the one
+    from when the transition was collected (measured on chain_mass: 2.0 -> 1.6 SQP iterations
+    per actor-phase solve)."""
 
     ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
     SIDES = ("sol", "next_sol")  # the warm starts at s and at s'
@@ -118,15 +121,26 @@ class ReplayBuffer:
         i = self.pos
         self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
         for side, s in zip(self.SIDES, (sol, next_sol)):
-            warm = self.warm[side]
+            self.set_warm_starts(side, [i], [s])
+        self.pos = (self.pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
+
+    def set_warm_starts(self, side: str, idx, sols: list[Solution | None]) -> None:
+        """Store sols as the warm starts of rows idx (side "sol": at s, "next_sol": at s')."""
+        warm = self.warm[side]
+        for i, s in zip(idx, sols):
             warm["kind"][i] = -1 if s is None else self.KINDS.index(s.kind)
             if s is not None:
                 warm["success"][i], warm["u0"][i] = s.success, s.u0
                 for name in ("w", "lam_g", "lam_x"):
                     value = getattr(s, name)
                     warm[name][i, : value.size], warm[name][i, value.size :] = value, 0.0
-        self.pos = (self.pos + 1) % self.buffer_size
-        self.full = self.full or self.pos == 0
+
+    def refresh_warm_starts(self, side: str, idx, sols: list[Solution]) -> None:
+        """The successful ones of sols, solved at rows idx, become those rows' warm starts (a
+        failed solve keeps the old one)."""
+        ok = [j for j, s in enumerate(sols) if s.success]
+        self.set_warm_starts(side, np.asarray(idx)[ok], [sols[j] for j in ok])
 
     def warm_starts(self, side: str, idx) -> list[Solution | None]:
         """The warm starts of rows idx (side "sol": at s, "next_sol": at s') as Solutions (None: a row

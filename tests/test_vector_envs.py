@@ -10,6 +10,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
+import dataclasses
 import io
 
 import numpy as np
@@ -49,7 +50,9 @@ def test_the_autoreset_step_is_not_stored(num_envs, stored, episodes_started, tm
     steps per env (30 transitions each), one pending per env."""
     monkeypatch.chdir(tmp_path)
     buffers = recording_buffers(mpc_td3, monkeypatch)
-    result = mpc_td3.main(mpc_td3.Args(num_envs=num_envs, **SHORT))
+    # no actor phase (actor_starts = total_timesteps): the warm starts stay the collection's (the
+    # actor phase refreshes the sampled rows', see test_replay_buffer_refresh_keeps_newer_solutions)
+    result = mpc_td3.main(mpc_td3.Args(num_envs=num_envs, **{**SHORT, "actor_starts": 60}))
     (rb,) = buffers
     assert not rb.full and rb.pos == stored and result["steps"] == 60
     obs, next_obs, actions = rb.obs[: rb.pos], rb.next_obs[: rb.pos], rb.actions[: rb.pos, 0]
@@ -144,3 +147,63 @@ def test_replay_buffer_warm_starts_from_arrays():
     warm, next_warm = loaded.warm_starts("sol", rows), loaded.warm_starts("next_sol", rows)
     assert np.all(rows < 4) and all(w.kind == "V" for w in warm + next_warm)
     np.testing.assert_array_equal(np.stack([w.u0 for w in next_warm]), np.stack([sols[i + 1].u0 for i in rows]))
+
+
+def test_replay_buffer_refresh_keeps_newer_solutions():
+    """refresh_warm_starts stores the successful solutions of sampled rows (a failed one keeps the
+    old warm start): re-solving at the moved θ from the refreshed rows takes no SQP iteration, from
+    the collection's warm starts at least one."""
+    args = mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass", horizon=10))
+    mpc, env = mpc_td3.make_mpc(args), mpc_td3.make_env(args)
+    rb = training_support.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
+    obs, _ = env.reset(seed=1)
+    sols = [mpc.solve(obs)]
+    for _ in range(4):
+        obs, *_ = env.step(sols[-1].u0)
+        sols.append(mpc.solve(obs, warm_start=mpc.shift(sols[-1])))
+    for i in range(4):
+        rb.add(sols[i].P[: mpc.nx], sols[i + 1].P[: mpc.nx], sols[i].u0, -1.0, 0.0, sols[i], sols[i + 1])
+    theta = mpc.theta * 1.05  # the actor moved
+    rows = np.array([0, 2, 3])
+    states = rb.obs[rows]
+    old = mpc.solve_batch(states, theta=theta, warm_starts=rb.warm_starts("sol", rows))
+    assert all(s.success for s in old) and min(s.iterations for s in old) >= 1
+    newer = [dataclasses.replace(s) for s in old]
+    newer[2] = dataclasses.replace(newer[2], success=False, w=np.full_like(newer[2].w, np.nan))  # row 3 failed
+    rb.refresh_warm_starts("sol", rows, newer)
+    again = mpc.solve_batch(states, theta=theta, warm_starts=rb.warm_starts("sol", rows))
+    assert [s.iterations for s in again[:2]] == [0, 0]
+    np.testing.assert_allclose(again[0].u0, old[0].u0, atol=1e-5)
+    np.testing.assert_array_equal(rb.warm["sol"]["w"][3], rb.warm["next_sol"]["w"][2])  # row 3 kept its own
+    np.testing.assert_allclose(rb.warm["sol"]["w"][1], sols[1].w.astype(np.float32))  # rows not solved: unchanged
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_actor_phase_refreshes_the_solved_rows(script, tmp_path, monkeypatch):
+    """In the actor phase every target-actor batch refreshes its rows' warm starts at s' and every
+    actor update its rows' at s, with the rows sampled."""
+    monkeypatch.chdir(tmp_path)
+    calls = []
+
+    class Recording(script.ReplayBuffer):
+        def sample(self, batch_size, rng):
+            batch = super().sample(batch_size, rng)
+            calls.append(("sample", batch[-1].copy()))
+            return batch
+
+        def refresh_warm_starts(self, side, idx, sols):
+            calls.append((side, np.asarray(idx).copy()))
+            super().refresh_warm_starts(side, idx, sols)
+
+    monkeypatch.setattr(script, "ReplayBuffer", Recording)
+    result = script.main(script.Args(**SHORT))
+    sides = [side for side, _ in calls]
+    actor_phase = result["steps"] - SHORT["actor_starts"] - 1  # steps > actor_starts that update
+    assert sides.count("next_sol") == actor_phase
+    assert sides.count("sol") * SHORT["batch_size"] == result["policy_gradients"] > 0
+    sampled = None
+    for side, rows in calls:
+        if side == "sample":
+            sampled = rows
+        else:
+            np.testing.assert_array_equal(rows, sampled)
