@@ -50,7 +50,9 @@ DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
 HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
-HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest IPM iterations on chain_mass)
+HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest IPM iterations on chain_mass;
+# linear_system's cold QPs and hvac take 2-3x fewer at 1: option "sqp_hpipm_direct.mu0")
+DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0")  # solver_options of sqp_hpipm_direct
 HPIPM_TOL_COMP = 1e-10  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off)
 HPIPM_STATUS_NAMES = {1: "max_iter", 2: "min_step", 3: "nan"}  # HPIPM return codes other than success (0)
 # IPOPT's statuses that we accept as a solution.
@@ -320,8 +322,11 @@ class MPC:
         tol: NLP tolerance; max_iter: iteration limit; fallback: retry a failed structured
             solve with IPOPT; solver_options: extra options passed to casadi.nlpsol (plugin
             options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}); for
-            "sqp_hpipm_direct" only {"sqp_hpipm_direct.library_dir": folder}, the folder of the
-            libhpipm.so to call ("casadi": CasADi's; default: `hpipm_qp.default_library_dir()`).
+            "sqp_hpipm_direct" only "sqp_hpipm_direct.library_dir" (the folder of the libhpipm.so
+            to call; "casadi": CasADi's; default: `hpipm_qp.default_library_dir()`) and
+            "sqp_hpipm_direct.mu0" (HPIPM's initial barrier parameter, default HPIPM_MU0; it
+            depends on the problem's scale: 1 takes 2-3x fewer HPIPM iterations on linear_system's
+            cold QPs and on hvac).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
         jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
@@ -364,13 +369,15 @@ class MPC:
         self.jit = _resolve_jit(jit)
         self.solver_options = dict(solver_options or {})
         unknown = [k for k in self.solver_options
-                   if k.startswith("sqp_hpipm_direct.") and k != "sqp_hpipm_direct.library_dir"]
+                   if k.startswith("sqp_hpipm_direct.") and k not in DIRECT_OPTIONS]
         if unknown:
-            raise ValueError(f"unknown sqp_hpipm_direct options {unknown}; it takes only "
-                             "'sqp_hpipm_direct.library_dir'")
+            raise ValueError(f"unknown sqp_hpipm_direct options {unknown}; it takes only {list(DIRECT_OPTIONS)}")
         library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir")
         if library_dir not in (None, "casadi") and not os.path.exists(os.path.join(library_dir, "libhpipm.so")):
             raise ValueError(f"sqp_hpipm_direct.library_dir: no libhpipm.so in {library_dir!r}")
+        mu0 = self.solver_options.get("sqp_hpipm_direct.mu0", HPIPM_MU0)
+        if isinstance(mu0, bool) or not isinstance(mu0, (int, float)) or not np.isfinite(mu0) or mu0 <= 0:
+            raise ValueError(f"sqp_hpipm_direct.mu0 must be a positive number, got {mu0!r}")
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
         self._theta_shapes = {n: s.shape for n, s in ocp.theta.items()}
@@ -531,8 +538,9 @@ class MPC:
                     prob = self._problems[kind]
                     library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir",
                                                           hpipm_qp.default_library_dir())
+                    mu0 = float(self.solver_options.get("sqp_hpipm_direct.mu0", HPIPM_MU0))
                     solvers[key] = _StructuredSQP(prob, prob.stage_kkt(self.jit), tol_nlp, self.max_iter,
-                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, HPIPM_MU0, library_dir)
+                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, mu0, library_dir)
                     return solvers[key]
                 if key not in self._solver_specs:
                     self._solver_specs[key] = self._solver_spec(*key)

@@ -5,8 +5,8 @@ random cotangent v, which gives vᵀ∂π/∂θ and vᵀ∂π/∂s per sample. S
 in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each configuration is
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
-    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct (each
-                        also on threads)
+    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct and
+                        sqp_hpipm_direct with HPIPM's mu0 = 1 (each also on threads)
     chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads
 
 and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
@@ -44,6 +44,8 @@ torch.set_num_threads(1)
 COLUMNS = ("task", "solver", "jit", "workers", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
            "polished", "sparse_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
+DIRECT_MU0_1 = "sqp_hpipm_direct mu0=1"
+SOLVER_VARIANTS = {DIRECT_MU0_1: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0})}  # row label -> (solver, options)
 
 
 @dataclasses.dataclass
@@ -85,7 +87,9 @@ def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, 
 def main(args: Args) -> list[dict]:
     configs = [("linear_system", "ipopt", None, 1), ("linear_system", "sqp_hpipm", None, 1),
                ("linear_system", "sqp_hpipm", None, args.workers), ("linear_system", "sqp_hpipm_direct", None, 1),
-               ("linear_system", "sqp_hpipm_direct", None, args.workers), ("linear_system", "sqp_hpipm", False, 1),
+               ("linear_system", "sqp_hpipm_direct", None, args.workers),
+               ("linear_system", DIRECT_MU0_1, None, 1), ("linear_system", DIRECT_MU0_1, None, args.workers),
+               ("linear_system", "sqp_hpipm", False, 1),
                ("chain_mass", "sqp_hpipm", None, 1), ("chain_mass", "sqp_hpipm", None, args.workers),
                ("chain_mass", "sqp_hpipm", False, 1)]
     batches, layers = {}, {}
@@ -95,7 +99,8 @@ def main(args: Args) -> list[dict]:
         S, size = batches[task]
         key = (task, solver, jit)
         if key not in layers:
-            layers[key] = envs.make_mpc(task, solver=solver, jit=jit, **size)
+            name, options = SOLVER_VARIANTS.get(solver, (solver, {}))
+            layers[key] = envs.make_mpc(task, solver=name, jit=jit, solver_options=options, **size)
             layers[key].solve(S[0])  # builds the solver (and loads or compiles its Functions)
     v = {task: torch.as_tensor(np.random.default_rng(1).standard_normal((args.batch, layers[(task, "sqp_hpipm", None)].nu)))
          for task in batches}
@@ -113,10 +118,10 @@ def main(args: Args) -> list[dict]:
                      "sparse_lu": sparse_lu, "target": TARGETS[task]})
     for mpc in layers.values():
         mpc.close()
-    print(f"{'task':14s} {'solver':16s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
+    print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
           f"{'failed':>6s} {'polished':>8s} {'sparse LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
-        print(f"{r['task']:14s} {r['solver']:16s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
+        print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['sparse_lu']:9.0%}")
     for task, target in TARGETS.items():
         best = max(r["samples_per_s"] for r in rows if r["task"] == task)

@@ -185,7 +185,32 @@ def test_threaded_direct_solves_equal_sequential():
 def test_bad_direct_options_are_named():
     with pytest.raises(ValueError, match="unknown sqp_hpipm_direct options"):
         envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
-                      solver_options={"sqp_hpipm_direct.mu0": 1.0})
+                      solver_options={"sqp_hpipm_direct.mu_init": 1.0})
+    for bad in (0.0, -1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match="sqp_hpipm_direct.mu0 must be a positive number"):
+            envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
+                          solver_options={"sqp_hpipm_direct.mu0": bad})
     with pytest.raises(ValueError, match="libhpipm.so"):
         envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
                       solver_options={"sqp_hpipm_direct.library_dir": "/nonexistent"})
+
+
+def test_mu0_option_same_solutions_fewer_hpipm_iterations():
+    """sqp_hpipm_direct.mu0 = 1 on linear_system's cold QPs (states spread over its state bounds):
+    the same u0 as the default mu0 and as IPOPT at tol 1e-10, in fewer HPIPM iterations (the
+    README's reason for the option)."""
+    from envs import linear_system
+
+    S = np.random.default_rng(5).uniform(linear_system.S_LB, linear_system.S_UB, size=(12, 2))
+    default = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct")
+    small = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    ipopt = envs.make_mpc("linear_system", N=40, solver="ipopt", tol=1e-10)
+    iterations = {}
+    for name, mpc in (("default", default), ("small", small)):
+        iterations[name] = 0
+        for s in S:
+            sol = mpc.solve(s)
+            assert sol.success
+            iterations[name] += mpc._get_solver("V", "sqp_hpipm_direct", False).stats()["qp_iterations"]
+            np.testing.assert_allclose(sol.u0, ipopt.solve(s).u0, atol=1e-6)
+    assert iterations["small"] < 0.75 * iterations["default"]
