@@ -108,22 +108,29 @@ def test_two_envs_resume_equals_the_uninterrupted_run(script, stop_after, tmp_pa
     same_run(script.main(script.Args(resume=f"runs/{stopped['run_name']}")), full)
 
 
-def test_replay_buffer_warm_starts_from_arrays():
-    """The rebuilt warm start: u0 and success exact, w and the multipliers to float32 precision;
-    it starts the solver as the Solution does (same solution, as few iterations); the filled rows
-    round-trip through torch.save / torch.load(weights_only=True)."""
+def filled_buffer(seed: int):
+    """(mpc, env, buffer of 8 rows, sols): chain_mass's MPC (the scripts' defaults, N = 10), 4
+    closed-loop transitions from env seed `seed` stored with their Solutions at s and s'."""
     args = mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass", horizon=10))
     mpc, env = mpc_td3.make_mpc(args), mpc_td3.make_env(args)
     rb = training_support.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
-    nw, ng = (max(mpc.transcription(kind).nw for kind in "VQ"), max(mpc.transcription(kind).ng for kind in "VQ"))
-    assert rb.nbytes_per_transition() == 8 * (2 * 9 + 3 + 2) + 2 * (1 + 1 + 8 * 3 + 4 * (2 * nw + ng))
-    obs, _ = env.reset(seed=0)
+    obs, _ = env.reset(seed=seed)
     sols = [mpc.solve(obs)]
     for _ in range(4):
         obs, *_ = env.step(sols[-1].u0)
         sols.append(mpc.solve(obs, warm_start=mpc.shift(sols[-1])))
     for i in range(4):
         rb.add(sols[i].P[: mpc.nx], sols[i + 1].P[: mpc.nx], sols[i].u0, -1.0, 0.0, sols[i], sols[i + 1])
+    return mpc, env, rb, sols
+
+
+def test_replay_buffer_warm_starts_from_arrays():
+    """The rebuilt warm start: u0 and success exact, w and the multipliers to float32 precision;
+    it starts the solver as the Solution does (same solution, as few iterations); the filled rows
+    round-trip through torch.save / torch.load(weights_only=True)."""
+    mpc, env, rb, sols = filled_buffer(seed=0)
+    nw, ng = (max(mpc.transcription(kind).nw for kind in "VQ"), max(mpc.transcription(kind).ng for kind in "VQ"))
+    assert rb.nbytes_per_transition() == 8 * (2 * 9 + 3 + 2) + 2 * (1 + 1 + 8 * 3 + 4 * (2 * nw + ng))
     buffer = io.BytesIO()
     torch.save(rb.state_dict(), buffer)
     buffer.seek(0)
@@ -153,16 +160,7 @@ def test_replay_buffer_refresh_keeps_newer_solutions():
     """refresh_warm_starts stores the successful solutions of sampled rows (a failed one keeps the
     old warm start): re-solving at the moved θ from the refreshed rows takes no SQP iteration, from
     the collection's warm starts at least one."""
-    args = mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass", horizon=10))
-    mpc, env = mpc_td3.make_mpc(args), mpc_td3.make_env(args)
-    rb = training_support.ReplayBuffer(8, env.observation_space.shape[0], env.action_space.shape[0], mpc)
-    obs, _ = env.reset(seed=1)
-    sols = [mpc.solve(obs)]
-    for _ in range(4):
-        obs, *_ = env.step(sols[-1].u0)
-        sols.append(mpc.solve(obs, warm_start=mpc.shift(sols[-1])))
-    for i in range(4):
-        rb.add(sols[i].P[: mpc.nx], sols[i + 1].P[: mpc.nx], sols[i].u0, -1.0, 0.0, sols[i], sols[i + 1])
+    mpc, _, rb, sols = filled_buffer(seed=1)
     theta = mpc.theta * 1.05  # the actor moved
     rows = np.array([0, 2, 3])
     states = rb.obs[rows]
