@@ -862,7 +862,7 @@ class MPC:
         if not sol.success:
             return np.zeros(sol.P.size)
         prob = self._problems[sol.kind]
-        return np.asarray(prob.lagrangian_gradient(sol.w, sol.lam_g, sol.P)).ravel()
+        return prob.lagrangian_gradient_values(sol.w, sol.lam_g, sol.P)[0].ravel()
 
     def value_gradient(self, sol: Solution) -> np.ndarray:
         """∇θV (V-solution) or ∇θQ (Q-solution): ∇θ of the Lagrangian at the solution, (n_theta,).
@@ -900,7 +900,7 @@ class MPC:
         if sol._kkt is not None:
             return sol._kkt
         prob = self._problems[sol.kind]
-        g_val = sol.g if sol.g is not None else np.asarray(prob.constraints(sol.w, sol.P)[0]).ravel()
+        g_val = sol.g if sol.g is not None else prob.constraint_values(sol.w, sol.P)[0].ravel()
         lower, upper, rows_lower, rows_upper, ambiguous = _classify(
             prob, sol.w, sol.lam_x, g_val, sol.lam_g, self.active_set_tol)
         fixed_active = np.zeros(prob.ng, bool)
@@ -948,16 +948,16 @@ class MPC:
             guess = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active)
             w = np.where(lower & ~fixed_var, prob.lbw, np.where(upper & ~fixed_var, prob.ubw, sol.w))
             lam_g = guess.lam_g
-            g_val = np.asarray(prob.constraints(w, sol.P)[0]).ravel()
+            g_val = prob.constraint_values(w, sol.P)[0].ravel()
             target = np.where(rows_upper, prob.ubg, prob.lbg)
             residual = np.concatenate([
-                np.asarray(prob.stationarity(w, lam_g, sol.P)).ravel() * guess.free,
+                prob.stationarity_values(w, lam_g, sol.P)[0].ravel() * guess.free,
                 np.where(guess.keep_rows, g_val - target, 0.0)])
             K = stages.matrix(stages.blocks(w, lam_g, sol.P), guess.mask)
             step, _ = _solve_kkt(K, -residual, prob.nw)
             w_new, lam_new = w + step[:prob.nw], lam_g + step[prob.nw:]
-            g_new = np.asarray(prob.constraints(w_new, sol.P)[0]).ravel()
-            lam_x = -np.asarray(prob.stationarity(w_new, lam_new, sol.P)).ravel() * ~guess.free
+            g_new = prob.constraint_values(w_new, sol.P)[0].ravel()
+            lam_x = -prob.stationarity_values(w_new, lam_new, sol.P)[0].ravel() * ~guess.free
             tol = POLISH_TOL
             free = guess.free & ~fixed_var
             leave_bound = (lower & (lam_x > tol)) | (upper & (lam_x < -tol))  # wrong-sign bound multiplier
@@ -1249,6 +1249,10 @@ class _Transcription:
         self.stationarity = ca.Function(  # ∇_w L without the bound multipliers
             "lagrangian_gradient_w", [self.w, lam_g, self.P], [ca.gradient(lagrangian, self.w)])
         self.constraints = ca.Function("constraints", [self.w, self.P], [self.g, self.f])
+        # the same three on numpy buffers (no argument conversion; ~5x faster for linear_system at N = 40)
+        self.lagrangian_gradient_values = _BufferedFunction(self.lagrangian_gradient)
+        self.stationarity_values = _BufferedFunction(self.stationarity)
+        self.constraint_values = _BufferedFunction(self.constraints)
         self.theta_in_P = slice(nx + nu, nx + nu + ocp.theta_flat.numel())
         self.p_in_P = slice(self.theta_in_P.stop, self.theta_in_P.stop + ocp.p_flat.numel())
         self.p_stage_in_P = slice(self.p_in_P.stop, self.P.numel())  # stage-major: [p_stage_0; ...; p_stage_N]
@@ -1673,6 +1677,7 @@ class _StageKKT:
         stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
         terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
         self.stage_map = stage.map(N)
+        self._stage_map_values, self._terminal_values = _BufferedFunction(self.stage_map), _BufferedFunction(terminal)
         # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
         obj = c * (ocp.stage_cost + ocp.slack_penalty(sig))
         objN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True))
@@ -1934,9 +1939,10 @@ class _StageKKT:
         """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
         th, PL = self._split_P(P)
         N = self.var_idx.shape[1]
-        Hv, Jv = self.stage_map(w[self.var_idx], lam_g[self.con_idx], th, PL[:, :N], self.discount)
-        HNv, JNv = self.terminal(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN)
-        return np.asarray(Hv), np.asarray(Jv), np.asarray(HNv).ravel(), np.asarray(JNv).ravel()
+        th_stages = np.repeat(th[:, None], N, axis=1)  # the map's buffer takes every stage's copy
+        Hv, Jv = self._stage_map_values(w[self.var_idx], lam_g[self.con_idx], th_stages, PL[:, :N], self.discount)
+        HNv, JNv = self._terminal_values(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN)
+        return Hv, Jv, HNv.ravel(), JNv.ravel()
 
     def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
         """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
