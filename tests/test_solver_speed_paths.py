@@ -47,6 +47,35 @@ def test_stagewise_jac_fg_equals_casadi_ad_of_the_transcription(task):
             assert stagewise.sparsity_out(3) == reference.sparsity_out(3)
 
 
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_buffered_backward_functions_equal_casadi_calls(task):
+    """The numpy-buffer evaluations the sensitivities use (constraints, Lagrangian gradients, KKT
+    stage blocks) give bitwise the numbers of plain CasADi calls, on both problems, at points off
+    the solution."""
+    mpc = envs.make_mpc(task, **TASK_SIZES[task])
+    state, p_stage = reset_state(task, mpc)
+    sol = mpc.solve(state, p_stage=p_stage)
+    rng = np.random.default_rng(2)
+    for kind in ("V", "Q"):
+        prob = mpc.transcription(kind)
+        stages = prob.stage_kkt(mpc.jit)
+        P = sol.P.copy()
+        P[mpc.nx:mpc.nx + mpc.nu] = sol.u0 + 0.01
+        w, lam_g = sol.w[:prob.nw] + 1e-2 * rng.standard_normal(prob.nw), rng.standard_normal(prob.ng)
+        for buffered, fn, args in ((prob.constraint_values, prob.constraints, (w, P)),
+                                   (prob.stationarity_values, prob.stationarity, (w, lam_g, P)),
+                                   (prob.lagrangian_gradient_values, prob.lagrangian_gradient, (w, lam_g, P))):
+            plain = fn(*args)
+            for ours, theirs in zip(buffered(*args), plain if isinstance(plain, (tuple, list)) else [plain]):
+                np.testing.assert_array_equal(ours, np.array(theirs), err_msg=f"{task} {kind}: {fn.name()}")
+        th, PL = stages._split_P(P)
+        N = stages.var_idx.shape[1]
+        Hv, Jv = stages.stage_map(w[stages.var_idx], lam_g[stages.con_idx], th, PL[:, :N], stages.discount)
+        HNv, JNv = stages.terminal(w[stages.varN_idx], lam_g[stages.conN_idx], th, PL[:, N], stages.discountN)
+        for ours, theirs in zip(stages.blocks(w, lam_g, P), (Hv, Jv, HNv, JNv)):
+            np.testing.assert_array_equal(ours, np.array(theirs).reshape(ours.shape), err_msg=f"{task} {kind}: blocks")
+
+
 @pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])
 def test_compiled_derivatives_give_the_same_solutions_as_casadi_ad(solver):
     fast = envs.make_mpc("chain_mass", n_mass=3, N=8, solver=solver)
