@@ -25,19 +25,26 @@ def reset_state(task: str, mpc, seed: int = 0):
     return envs.mpc_inputs(task, obs, mpc.N)
 
 
-@pytest.mark.parametrize("task", envs.TASKS)
-def test_stagewise_jac_fg_equals_casadi_ad_of_the_transcription(task):
+def solved_with_action(task: str):
+    """(mpc, its V-solution at the env's first state, that solution's P with the action u0 + 0.01):
+    the Q-problem's action enters g (u0 - a), so P is a point of both problems."""
     mpc = envs.make_mpc(task, **TASK_SIZES[task])
     state, p_stage = reset_state(task, mpc)
     sol = mpc.solve(state, p_stage=p_stage)
+    P = sol.P.copy()
+    P[mpc.nx:mpc.nx + mpc.nu] = sol.u0 + 0.01
+    return mpc, sol, P
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_stagewise_jac_fg_equals_casadi_ad_of_the_transcription(task):
+    mpc, sol, P = solved_with_action(task)
     rng = np.random.default_rng(1)
     for kind in ("V", "Q"):
         prob = mpc.transcription(kind)
         reference = ca.Function("reference", [prob.w, prob.P],
                                 [prob.f, ca.gradient(prob.f, prob.w), prob.g, ca.jacobian(prob.g, prob.w)])
         stagewise = prob.stage_kkt(True).jac_fg_function()
-        P = sol.P.copy()
-        P[mpc.nx:mpc.nx + mpc.nu] = sol.u0 + 0.01  # the Q-problem's action enters g (u0 - a)
         for _ in range(3):
             w = sol.w + 1e-2 * rng.standard_normal(prob.nw)
             ours, theirs = stagewise(w, P), reference(w, P)
@@ -52,15 +59,11 @@ def test_buffered_backward_functions_equal_casadi_calls(task):
     """The numpy-buffer evaluations the sensitivities use (constraints, Lagrangian gradients, KKT
     stage blocks) give bitwise the numbers of plain CasADi calls, on both problems, at points off
     the solution."""
-    mpc = envs.make_mpc(task, **TASK_SIZES[task])
-    state, p_stage = reset_state(task, mpc)
-    sol = mpc.solve(state, p_stage=p_stage)
+    mpc, sol, P = solved_with_action(task)
     rng = np.random.default_rng(2)
     for kind in ("V", "Q"):
         prob = mpc.transcription(kind)
         stages = prob.stage_kkt(mpc.jit)
-        P = sol.P.copy()
-        P[mpc.nx:mpc.nx + mpc.nu] = sol.u0 + 0.01
         w, lam_g = sol.w[:prob.nw] + 1e-2 * rng.standard_normal(prob.nw), rng.standard_normal(prob.ng)
         for buffered, fn, args in ((prob.constraint_values, prob.constraints, (w, P)),
                                    (prob.stationarity_values, prob.stationarity, (w, lam_g, P)),
