@@ -239,27 +239,25 @@ class OcpQp:
                               sptr["lam_ub"], sptr["lam_lg"], sptr["lam_ug"], sptr["lam_ls"], sptr["lam_us"])
         self._solve_args = (P(self._qp), P(self._sol), P(self._arg), P(self._ws))
         self._status, self._iter = ctypes.c_int(0), ctypes.c_int(0)
-        self._nbu, self._nbx, self._ng = nbu, nbx, ng
+        # bounds per stage, by bound name (the layout of the masks)
+        self._bound_counts = {"lbu": nbu, "ubu": nbu, "lbx": nbx, "ubx": nbx, "lg": ng, "ug": ng}
         self._masks_pending: dict[str, np.ndarray] = {}
         self.masks: dict[str, np.ndarray] = {}  # every mask set so far, by bound name (lbu, ubu, ...)
 
     def set_masks(self, **masks: np.ndarray) -> None:
         """Masks (1 keep, 0 drop) of lbu, ubu, lbx, ubx, lg, ug: all stages back to back, as the
         bound data. They take effect in the next solve and persist."""
-        counts = {"lbu": self._nbu, "ubu": self._nbu, "lbx": self._nbx, "ubx": self._nbx, "lg": self._ng,
-                  "ug": self._ng}
         for key, mask in masks.items():
             name = key.removesuffix("_mask")
             mask = np.asarray(mask, float)
-            if mask.size != counts[name].sum():
-                raise ValueError(f"{key} has {mask.size} entries, expected {counts[name].sum()}")
+            if mask.size != self._bound_counts[name].sum():
+                raise ValueError(f"{key} has {mask.size} entries, expected {self._bound_counts[name].sum()}")
             self._masks_pending[name] = mask
             self.masks[name] = mask
 
     def _apply_masks(self) -> None:
         for name, mask in self._masks_pending.items():
-            counts = {"lbu": self._nbu, "ubu": self._nbu, "lbx": self._nbx, "ubx": self._nbx,
-                      "lg": self._ng, "ug": self._ng}[name]
+            counts = self._bound_counts[name]
             setter = getattr(self.lib, f"d_ocp_qp_set_{name}_mask")
             offsets = np.concatenate([[0], np.cumsum(counts)])
             for k in range(self.dims.N + 1):
