@@ -54,7 +54,6 @@ HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest
 # linear_system's cold QPs and hvac take 2-3x fewer at 1: option "sqp_hpipm_direct.mu0")
 DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0")  # solver_options of sqp_hpipm_direct
 HPIPM_TOL_COMP = 1e-10  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off)
-HPIPM_STATUS_NAMES = {1: "max_iter", 2: "min_step", 3: "nan"}  # HPIPM return codes other than success (0)
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the same point (see MPC.solve)
@@ -372,12 +371,13 @@ class MPC:
                    if k.startswith("sqp_hpipm_direct.") and k not in DIRECT_OPTIONS]
         if unknown:
             raise ValueError(f"unknown sqp_hpipm_direct options {unknown}; it takes only {list(DIRECT_OPTIONS)}")
-        library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir")
+        library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir")  # None: the default, at first use
         if library_dir not in (None, "casadi") and not os.path.exists(os.path.join(library_dir, "libhpipm.so")):
             raise ValueError(f"sqp_hpipm_direct.library_dir: no libhpipm.so in {library_dir!r}")
         mu0 = self.solver_options.get("sqp_hpipm_direct.mu0", HPIPM_MU0)
         if isinstance(mu0, bool) or not isinstance(mu0, (int, float)) or not np.isfinite(mu0) or mu0 <= 0:
             raise ValueError(f"sqp_hpipm_direct.mu0 must be a positive number, got {mu0!r}")
+        self._direct_library_dir, self._direct_mu0 = library_dir, float(mu0)
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
         self._theta_shapes = {n: s.shape for n, s in ocp.theta.items()}
@@ -536,11 +536,11 @@ class MPC:
                 if solver == "sqp_hpipm_direct":
                     tol_nlp = self.tol if tol is None else tol
                     prob = self._problems[kind]
-                    library_dir = self.solver_options.get("sqp_hpipm_direct.library_dir",
-                                                          hpipm_qp.default_library_dir())
-                    mu0 = float(self.solver_options.get("sqp_hpipm_direct.mu0", HPIPM_MU0))
+                    library_dir = self._direct_library_dir
+                    if library_dir is None:
+                        library_dir = hpipm_qp.default_library_dir()
                     solvers[key] = _StructuredSQP(prob, prob.stage_kkt(self.jit), tol_nlp, self.max_iter,
-                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, mu0, library_dir)
+                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, self._direct_mu0, library_dir)
                     return solvers[key]
                 if key not in self._solver_specs:
                     self._solver_specs[key] = self._solver_spec(*key)
@@ -1558,7 +1558,7 @@ class _StructuredSQP:
             lam_x_qp = np.zeros(self.nw)
             lam_x_qp[self.w_of_box[self.box_var]] = lam_box[self.box_var]
             if qp_status == 3 or not (np.isfinite(step).all() and np.isfinite(lam_box).all()):
-                status = f"QP_failed_{HPIPM_STATUS_NAMES.get(qp_status, qp_status)}"
+                status = f"QP_failed_{hpipm_qp.HPIPM_STATUS.get(qp_status, qp_status)}"
                 break
             # ℓ1-merit backtracking line search
             sigma = max(sigma, 1.01 * max(np.max(np.abs(lam_g_qp), initial=0.0), np.max(np.abs(lam_x_qp), initial=0.0)))
