@@ -50,7 +50,6 @@ class ReplayableEnv(gym.Wrapper):
         return obs
 
 
-
 def _training_env(make_env: Callable[[], gym.Env], index: int, seed: int, in_worker: bool) -> ReplayableEnv:
     if in_worker:  # Ctrl-C reaches the whole process group: the main process stops the run (stop_on_signals)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -80,6 +79,7 @@ def training_phases(total_timesteps: int, learning_starts: int, actor_starts: in
 def any_multiple(step: int, n: int, every: int) -> bool:
     """True if one of the steps step, ..., step + n - 1 is a multiple of `every`."""
     return (step + n - 1) // every * every >= step
+
 
 class ReplayBuffer:
     """Transitions (s, a, r, s', done) and the MPC actor's warm starts at s (for the actor update)

@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 import hpipm_qp  # noqa: E402
+import mpc_core  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -53,7 +54,7 @@ def one_qp(n_mass: int, avx2_dir: str, repeats: int) -> dict:
     for build, folder in (("casadi", None), ("avx2", avx2_dir)):
         if build == "avx2" and folder is None:
             continue
-        qp = hpipm_qp.OcpQp(source.dims, mode="speed", tol=1e-8, mu0=1e2, library_dir=folder)
+        qp = hpipm_qp.OcpQp(source.dims, mode="speed", tol=1e-8, mu0=mpc_core.HPIPM_MU0, library_dir=folder)
         for name, values in source.data.items():
             qp.data[name][:] = values
         qp.set_masks(**{f"{k}_mask": v for k, v in source.masks.items()})
