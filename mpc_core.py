@@ -26,7 +26,9 @@ import concurrent.futures
 import dataclasses
 import hashlib
 import itertools
+import multiprocessing
 import os
+import pickle
 import platform
 import shutil
 import subprocess
@@ -34,6 +36,7 @@ import tempfile
 import threading
 import time
 import warnings
+import weakref
 from typing import Any, Mapping, Sequence
 
 import casadi as ca
@@ -65,9 +68,18 @@ REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver'
 ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT solve as ill-conditioned
 REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix
 REFINEMENT_STEPS = 5  # iterative-refinement steps after a regularized solve
+# Parallel batches (MPC.solve_batch, MPC.policy_vjps_batch): threads, or worker processes forked from
+# this one. Processes pay where Python holds the GIL for most of an item's time (sqp_hpipm_direct, the
+# sparse-LU backward: linear_system's batch 1.4-1.9x as fast on 2 processes, 1.1x on 2 threads), not
+# where CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
+PARALLEL_BACKENDS = ("threads", "processes")
+PROCESS_MIN_ITEMS = 8  # items per worker below which a batch stays in this process (a round trip is ~1 ms)
+FORK_AVAILABLE = "fork" in multiprocessing.get_all_start_methods()
 # CasADi's symbolic construction is not thread-safe: every Function built on first use (solvers,
 # stage blocks, sensitivity pipelines) is built while holding this lock
 _BUILD_LOCK = threading.RLock()
+# the MPCs that have worker processes, by id: a worker, forked from this process, finds its copy here
+_FORKED_MPCS: "weakref.WeakValueDictionary[int, MPC]" = weakref.WeakValueDictionary()
 
 
 # --------------------------------------------------------------------------------------
@@ -276,7 +288,9 @@ class ActiveSet:
             inactive multipliers set to zero, or its polished version (`polished`);
         polished: a Newton step on the identified active set refined the solution;
         degenerate: the KKT matrix was singular or ill-conditioned, or polishing found no
-            consistent active set: gradients at this solution are best-effort (counted).
+            consistent active set: gradients at this solution are best-effort (counted);
+        riccati_singular: a stage block of the Riccati recursion was singular, so the
+            adjoint solves take the sparse LU of the full matrix.
     """
 
     free: np.ndarray
@@ -289,6 +303,11 @@ class ActiveSet:
     full_lu: Any = None  # its sparse LU
     regularized: bool = False  # full_lu factorizes the regularized matrix (K singular)
     counted: bool = False  # already counted in MPC.degenerate_gradients
+    riccati_singular: bool = False
+
+    def portable(self) -> "ActiveSet":
+        """A copy without the factorization (which cannot leave its process) and the matrix."""
+        return dataclasses.replace(self, matrix=None, full_lu=None)
 
     @property
     def mask(self) -> np.ndarray:
@@ -413,6 +432,11 @@ class MPC:
         self._pool_workers = 0
         self._count_lock = threading.Lock()
         self.degenerate_gradients = 0  # sensitivities so far whose KKT matrix was singular or ill-conditioned
+        # worker processes of solve_batch / policy_vjps_batch (see _process_map)
+        self._processes: list[_WorkerProcess] | None = None
+        self._processes_config: tuple = ()
+        self._processes_failed = False
+        self._owner_pid = os.getpid()
 
     # ---- θ and p handling -------------------------------------------------------------
 
@@ -755,15 +779,20 @@ class MPC:
 
     def solve_batch(self, S: Any, theta: Any = None, actions: Any = None, p: Any = None,
                     warm_starts: Sequence[Solution | None] | None = None, workers: int = 1,
-                    p_stage: Any = None) -> list[Solution]:
+                    p_stage: Any = None, backend: str = "threads") -> list[Solution]:
         """Solve for each row of S (B, nx); results equal sequential `solve` calls.
 
         actions: None or (B, nu) (Q-problems); theta, p: one value for all, or per-sample
         arrays (B, n_theta) / (B, n_p); p_stage: one value for all (as in `solve`) or
         per-sample (B, N+1, n_p_stage); warm_starts: None or a list of B Solutions/None.
-        workers > 1 spreads the solves over that many threads (CasADi releases the GIL while
-        it solves; each thread has its own solver instances), in contiguous chunks.
+        workers > 1 spreads the solves over that many threads (backend "threads": CasADi's
+        solvers release the GIL while they solve; each thread has its own solver instances), or
+        over this process and workers - 1 worker processes (backend "processes", see
+        `_process_map`; batches of fewer than PROCESS_MIN_ITEMS per worker stay in this process),
+        in contiguous chunks. Processes pay when Python holds the GIL for most of a solve
+        (sqp_hpipm_direct, whose loop is Python; see PARALLEL_BACKENDS).
         """
+        self._check_backend(backend)
         S = np.asarray(S, dtype=float)
         if S.ndim != 2 or S.shape[1] != self.nx:
             raise ValueError(f"S has shape {S.shape}, expected (B, {self.nx})")
@@ -803,7 +832,70 @@ class MPC:
         else:
             p_stages = [self._parse_p_stage(p_stage)] * B
         jobs = list(zip(S, thetas, acts, ps, warm_starts, p_stages))
+        if backend == "processes":
+            return self._process_map("solve", jobs, workers)
         return self.parallel_map(lambda job: self.solve(*job), jobs, workers)
+
+    @staticmethod
+    def _check_backend(backend: str) -> None:
+        if backend not in PARALLEL_BACKENDS:
+            raise ValueError(f"unknown parallel backend {backend!r}; choose from {PARALLEL_BACKENDS}")
+
+    def _process_map(self, method: str, items: Sequence[tuple], workers: int) -> list:
+        """[getattr(self, method)(*item) for item in items] over this process and workers - 1
+        worker processes, in contiguous chunks (this process takes the first).
+
+        The workers are forked from this process on first use and kept: each has a copy of this
+        MPC as it was then (its solvers included), so every input a solve depends on travels
+        with the item (solve_batch parses θ, p and p_stage here), and a change of the solver
+        settings (solver, tol, max_iter, fallback, active_set_tol) forks new workers. Items and
+        results are pickled (a linear_system N = 40 Solution is ~10 kB). Runs in this process
+        alone when workers ≤ 1, the batch has fewer than PROCESS_MIN_ITEMS items per worker,
+        the platform has no fork, or in a worker itself. A worker that dies or raises hands its
+        chunk back to this process, with a warning; this MPC then uses threads.
+        """
+        items = list(items)
+        workers = max(1, min(int(workers), len(items) // PROCESS_MIN_ITEMS))
+        if workers > 1 and (self._processes_failed or not FORK_AVAILABLE):
+            return self.parallel_map(lambda item: getattr(self, method)(*item), items, workers)
+        if workers == 1 or os.getpid() != self._owner_pid:
+            return [getattr(self, method)(*item) for item in items]
+        pool = self._worker_processes(workers - 1)
+        chunks = np.array_split(np.arange(len(items)), workers)
+        sent = []
+        for worker, chunk in zip(pool, chunks[1:]):
+            try:
+                worker.submit(method, [items[i] for i in chunk])
+                sent.append(worker)
+            except Exception as err:  # its pipe is closed: the worker died
+                sent.append(err)
+        results = [getattr(self, method)(*items[i]) for i in chunks[0]]
+        for chunk, worker in zip(chunks[1:], sent):
+            try:
+                if isinstance(worker, Exception):
+                    raise worker
+                results += worker.result()
+            except Exception as err:  # the worker died or raised
+                if not self._processes_failed:
+                    warnings.warn(f"an MPC worker process failed ({err!r}); its {len(chunk)} items are "
+                                  "solved in this process, and this MPC uses threads from now on",
+                                  RuntimeWarning, stacklevel=3)
+                self._processes_failed = True
+                results += [getattr(self, method)(*items[i]) for i in chunk]
+        if self._processes_failed:
+            self.close()
+        return results
+
+    def _worker_processes(self, n: int) -> list["_WorkerProcess"]:
+        """n worker processes forked from this process (see `_process_map`)."""
+        config = (n, self.solver, self.tol, self.max_iter, self.fallback, self.active_set_tol)
+        if self._processes is None or self._processes_config != config:
+            self.close()
+            _FORKED_MPCS[id(self)] = self
+            with _BUILD_LOCK:  # fork while no thread is building a CasADi Function
+                self._processes = [_WorkerProcess(id(self)) for _ in range(n)]
+            self._processes_config = config
+        return self._processes
 
     def parallel_map(self, fn, items: Sequence, workers: int) -> list:
         """[fn(item) for item in items], spread over `workers` threads (the calling thread and a
@@ -837,11 +929,15 @@ class MPC:
         return results
 
     def close(self) -> None:
-        """Shut down the threads of solve_batch and parallel_map, if any."""
+        """Shut down the threads and worker processes of solve_batch and parallel_map, if any."""
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
             self._pool_workers = 0
+        if self._processes is not None:
+            for worker in self._processes:
+                worker.close()
+            self._processes = None
 
     def __getstate__(self) -> dict:
         raise TypeError("MPC objects are not picklable (they hold CasADi solvers and threads)")
@@ -1010,11 +1106,13 @@ class MPC:
             return zeros
         stages = prob.stage_kkt(self.jit)
         result = None
-        if kkt.matrix is None:  # Riccati, unless an earlier call found a singular stage block
+        if not kkt.riccati_singular:  # Riccati, unless an earlier call found a singular stage block
             fn = stages.compiled_sensitivity(m)
             g_theta, g_s = fn(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], V)
             if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
                 result = g_theta, g_s
+            else:
+                kkt.riccati_singular = True
         if result is None:  # a singular stage block: the sparse LU of the full matrix
             kkt = self._full_factorization(sol)
             rhs = np.zeros((kkt.matrix.shape[0], m))
@@ -1059,6 +1157,46 @@ class MPC:
         g_theta, g_s = self._policy_sensitivity(sol, v.reshape(-1, 1))
         return g_theta.ravel(), g_s.ravel()
 
+    def policy_vjps_batch(self, sols: Sequence[Solution], V: Any, workers: int = 1,
+                          backend: str = "threads") -> tuple[np.ndarray, np.ndarray]:
+        """`policy_vjps` of each solution: (vᵢᵀ∂π/∂θ (B, n_theta), vᵢᵀ∂π/∂s (B, nx)) for V (B, nu).
+
+        workers > 1 with backend "processes" spreads them over worker processes as
+        `solve_batch` does; each solution then gets the active set its worker found (so
+        `sol.degenerate` and `degenerate_gradients` count as if computed here). Threads do not
+        pay here (the many small numpy and CasADi calls of a VJP contend for the GIL: 2 threads
+        were 1.5x slower than one), so backend "threads" computes them in this thread.
+        """
+        self._check_backend(backend)
+        sols = list(sols)
+        V = np.asarray(V, dtype=float)
+        if V.shape != (len(sols), self.nu):
+            raise ValueError(f"V has shape {V.shape}, expected ({len(sols)}, {self.nu})")
+        if backend == "threads":
+            workers = 1
+        results = self._process_map("_policy_vjps_with_active_set", list(zip(sols, V)), workers)
+        for sol, (_, _, kkt) in zip(sols, results):
+            if kkt is not None and sol._kkt is not kkt:  # computed in a worker process
+                seen = sol._kkt is not None and sol._kkt.counted
+                if kkt.degenerate and not seen:
+                    with self._count_lock:
+                        self.degenerate_gradients += 1
+                kkt.counted = kkt.degenerate
+                sol._kkt = kkt
+        n_theta = self.n_theta
+        G_theta = np.array([r[0] for r in results]).reshape(len(sols), n_theta)
+        G_s = np.array([r[1] for r in results]).reshape(len(sols), self.nx)
+        return G_theta, G_s
+
+    def _policy_vjps_with_active_set(self, sol: Solution, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, ActiveSet | None]:
+        """policy_vjps and the active set it used (portable: it may travel back from a worker)."""
+        g_theta, g_s = self.policy_vjps(sol, v)
+        if sol._kkt is None:
+            return g_theta, g_s, None
+        if os.getpid() != self._owner_pid:
+            return g_theta, g_s, sol._kkt.portable()
+        return g_theta, g_s, sol._kkt
+
 
 # --------------------------------------------------------------------------------------
 # The torch layer
@@ -1078,12 +1216,15 @@ class MPCLayer(torch.nn.Module):
     counts the failed solves: their actions are clipped fallbacks, their values 0, and
     their gradients zero. After a policy backward, `n_degenerate` counts the gradients
     whose KKT system was singular or ill-conditioned (regularized best effort, see
-    MPC.active_set). `workers` > 1 spreads the batch solves over threads.
+    MPC.active_set). `workers` > 1 spreads the batch solves over threads (backend "threads"),
+    or the solves and the policy VJPs over this process and worker processes forked from it
+    (backend "processes"; see MPC.solve_batch and PARALLEL_BACKENDS for which pays when).
     """
 
-    def __init__(self, mpc: MPC, workers: int = 1) -> None:
+    def __init__(self, mpc: MPC, workers: int = 1, backend: str = "threads") -> None:
         super().__init__()
-        self.mpc, self.workers = mpc, workers
+        MPC._check_backend(backend)
+        self.mpc, self.workers, self.backend = mpc, workers, backend
         self.theta = torch.nn.Parameter(torch.as_tensor(mpc.theta, dtype=torch.float64))
         self.last_solutions: list[Solution] = []
         self.n_failed = 0
@@ -1098,7 +1239,7 @@ class MPCLayer(torch.nn.Module):
         A = None if act is None else act.detach().cpu().numpy().astype(float)
         t0 = time.perf_counter()
         sols = self.mpc.solve_batch(S, theta=theta.detach().cpu().numpy(), actions=A, p=p, p_stage=p_stage,
-                                    warm_starts=warm_starts, workers=self.workers)
+                                    warm_starts=warm_starts, workers=self.workers, backend=self.backend)
         self.last_solve_time = time.perf_counter() - t0
         self.last_solutions = sols
         self.n_failed = sum(not s.success for s in sols)
@@ -1132,6 +1273,88 @@ class MPCLayer(torch.nn.Module):
 # --------------------------------------------------------------------------------------
 # Internals: symbols, the NLP transcription and the stage-wise KKT system
 # --------------------------------------------------------------------------------------
+
+
+class _WorkerProcess:
+    """A process forked from this one that runs methods of its copy of an MPC on lists of items,
+    one request at a time, over a pipe (MPC._process_map). It ignores Ctrl-C (the parent handles
+    it) and ends with the parent (daemon) or on `close`.
+
+    A request is written to the pipe by a helper thread: a pipe holds 64 kB, so writing the
+    ~1 MB of 128 Solutions waits for the worker to read them, and the caller can meanwhile
+    work on its own chunk (the write releases the GIL)."""
+
+    POLL_S = 1.0  # how often `result` checks that the process is still alive while it waits
+
+    def __init__(self, mpc_id: int) -> None:
+        context = multiprocessing.get_context("fork")
+        self.conn, child_end = context.Pipe()
+        self.process = context.Process(target=_worker_loop, args=(child_end, mpc_id), daemon=True,
+                                       name="mpc-worker")
+        self.process.start()
+        child_end.close()
+        self._sender: threading.Thread | None = None
+        self._send_error: BaseException | None = None
+
+    def submit(self, method: str, items: list[tuple]) -> None:
+        payload = pickle.dumps((method, items), protocol=pickle.HIGHEST_PROTOCOL)
+
+        def send() -> None:
+            try:
+                self.conn.send_bytes(payload)
+            except BaseException as err:  # the worker is gone: reported by result()
+                self._send_error = err
+
+        self._send_error = None
+        self._sender = threading.Thread(target=send, name="mpc-worker-send", daemon=True)
+        self._sender.start()
+
+    def result(self) -> list:
+        if self._sender is not None:
+            self._sender.join()
+            self._sender = None
+        if self._send_error is not None:
+            raise RuntimeError(f"worker process {self.process.pid} did not take the request: {self._send_error!r}")
+        while not self.conn.poll(self.POLL_S):
+            if not self.process.is_alive():
+                raise RuntimeError(f"worker process {self.process.pid} died (exit code {self.process.exitcode})")
+        ok, value = self.conn.recv()  # EOFError if it died while sending
+        if not ok:
+            raise RuntimeError(f"worker process {self.process.pid} raised: {value}")
+        return value
+
+    def close(self) -> None:
+        if self._sender is not None:
+            self._sender.join()
+        try:
+            self.conn.send_bytes(pickle.dumps(None))
+        except (OSError, ValueError):  # already gone
+            pass
+        self.process.join(timeout=5.0)
+        if self.process.is_alive():
+            self.process.terminate()
+        self.conn.close()
+
+
+def _worker_loop(conn: Any, mpc_id: int) -> None:
+    """The body of a _WorkerProcess: receive (method, items), send back (True, results) or
+    (False, the error), until None or the parent's end closes."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    mpc = _FORKED_MPCS[mpc_id]
+    while True:
+        try:
+            request = pickle.loads(conn.recv_bytes())
+        except EOFError:
+            return
+        if request is None:
+            return
+        method, items = request
+        try:
+            reply = (True, [getattr(mpc, method)(*item) for item in items])
+        except Exception as err:
+            reply = (False, repr(err))
+        conn.send(reply)
 
 
 def _as_column(expr: Any, name: str) -> ca.SX:
@@ -2185,13 +2408,10 @@ class _PolicyFunction(torch.autograd.Function):
         g = grad_a.detach().cpu().numpy()
         t0 = time.perf_counter()
         before = mpc.degenerate_gradients
-        # sequential: in threads the many small numpy and CasADi calls of a VJP contend for the GIL
-        # (2 threads were 1.5x slower than one here)
-        vjps = [mpc.policy_vjps(sol, g[i]) for i, sol in enumerate(ctx.sols)]
+        G_theta, grad_obs = mpc.policy_vjps_batch(ctx.sols, g, ctx.layer.workers, ctx.layer.backend)
         ctx.layer.last_sensitivity_time = time.perf_counter() - t0
         ctx.layer.n_degenerate = mpc.degenerate_gradients - before
-        grad_theta = np.sum([gt for gt, _ in vjps], axis=0)
-        grad_obs = np.stack([gs for _, gs in vjps])
+        grad_theta = G_theta.sum(axis=0)
         return torch.as_tensor(grad_theta, dtype=torch.float64), torch.as_tensor(grad_obs, dtype=torch.float64), \
             None, None, None
 

@@ -6,8 +6,10 @@ in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each confi
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
     linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct and
-                        sqp_hpipm_direct with HPIPM's mu0 = 1 (each also on threads)
-    chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads
+                        sqp_hpipm_direct with HPIPM's mu0 = 1 (each also on threads), and the
+                        last on worker processes (solves and backward, MPCLayer backend
+                        "processes")
+    chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads, + processes
 
 and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
 virtual machine for every derivative) on one thread. Per row also: the fraction of the samples
@@ -41,7 +43,7 @@ from mpc_core import MPCLayer  # noqa: E402
 
 torch.set_num_threads(1)
 
-COLUMNS = ("task", "solver", "jit", "workers", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
+COLUMNS = ("task", "solver", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
            "polished", "sparse_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
 DIRECT_MU0_1 = "sqp_hpipm_direct mu0=1"
@@ -55,7 +57,7 @@ class Args:
     repeats: int = 3
     """timed batches per configuration (the median is reported)"""
     workers: int = 2
-    """threads of the parallel rows"""
+    """threads or processes of the parallel rows"""
     out: str = "benchmarks/results/batch_throughput.csv"
     """CSV output ("" for none)"""
 
@@ -80,20 +82,24 @@ def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, 
     t2 = time.perf_counter()
     kkts = [sol._kkt for sol in layer.last_solutions if sol._kkt is not None]
     polished = sum(kkt.polished for kkt in kkts) / len(S)
-    sparse_lu = sum(kkt.matrix is not None for kkt in kkts) / len(S)
+    sparse_lu = sum(kkt.riccati_singular for kkt in kkts) / len(S)
     return t1 - t0, t2 - t1, layer.n_failed, polished, sparse_lu
 
 
 def main(args: Args) -> list[dict]:
-    configs = [("linear_system", "ipopt", None, 1), ("linear_system", "sqp_hpipm", None, 1),
-               ("linear_system", "sqp_hpipm", None, args.workers), ("linear_system", "sqp_hpipm_direct", None, 1),
-               ("linear_system", "sqp_hpipm_direct", None, args.workers),
-               ("linear_system", DIRECT_MU0_1, None, 1), ("linear_system", DIRECT_MU0_1, None, args.workers),
-               ("linear_system", "sqp_hpipm", False, 1),
-               ("chain_mass", "sqp_hpipm", None, 1), ("chain_mass", "sqp_hpipm", None, args.workers),
-               ("chain_mass", "sqp_hpipm", False, 1)]
+    k = args.workers
+    configs = [("linear_system", "ipopt", None, 1, "threads"), ("linear_system", "sqp_hpipm", None, 1, "threads"),
+               ("linear_system", "sqp_hpipm", None, k, "threads"),
+               ("linear_system", "sqp_hpipm_direct", None, 1, "threads"),
+               ("linear_system", "sqp_hpipm_direct", None, k, "threads"),
+               ("linear_system", DIRECT_MU0_1, None, 1, "threads"), ("linear_system", DIRECT_MU0_1, None, k, "threads"),
+               ("linear_system", DIRECT_MU0_1, None, k, "processes"),
+               ("linear_system", "sqp_hpipm", False, 1, "threads"),
+               ("chain_mass", "sqp_hpipm", None, 1, "threads"), ("chain_mass", "sqp_hpipm", None, k, "threads"),
+               ("chain_mass", "sqp_hpipm", None, k, "processes"),
+               ("chain_mass", "sqp_hpipm", False, 1, "threads")]
     batches, layers = {}, {}
-    for task, solver, jit, workers in configs:
+    for task, solver, jit, workers, backend in configs:
         if task not in batches:
             batches[task] = cold_states(task, args.batch)
         S, size = batches[task]
@@ -106,22 +112,22 @@ def main(args: Args) -> list[dict]:
          for task in batches}
     times = {c: [] for c in configs}
     for _ in range(args.repeats):  # interleaved, so that a load change hits every configuration
-        for task, solver, jit, workers in configs:
-            layer = MPCLayer(layers[(task, solver, jit)], workers=workers)
-            times[(task, solver, jit, workers)].append(time_batch(layer, batches[task][0], v[task]))
+        for task, solver, jit, workers, backend in configs:
+            layer = MPCLayer(layers[(task, solver, jit)], workers=workers, backend=backend)
+            times[(task, solver, jit, workers, backend)].append(time_batch(layer, batches[task][0], v[task]))
     rows = []
-    for (task, solver, jit, workers), ts in times.items():
+    for (task, solver, jit, workers, backend), ts in times.items():
         fwd, bwd, failed, polished, sparse_lu = (float(np.median([t[i] for t in ts])) for i in range(5))
         rows.append({"task": task, "solver": solver, "jit": "default" if jit is None else jit, "workers": workers,
-                     "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
+                     "backend": backend, "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "polished": polished,
                      "sparse_lu": sparse_lu, "target": TARGETS[task]})
     for mpc in layers.values():
         mpc.close()
-    print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
+    print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
           f"{'failed':>6s} {'polished':>8s} {'sparse LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
-        print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['forward_ms']:8.3f} "
+        print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['sparse_lu']:9.0%}")
     for task, target in TARGETS.items():
         best = max(r["samples_per_s"] for r in rows if r["task"] == task)

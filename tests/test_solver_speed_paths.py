@@ -2,8 +2,9 @@
 
 - the compiled stage-wise objective gradient and constraint Jacobian (`jac_fg` of sqpmethod,
   `grad_f`/`jac_g` of IPOPT) against CasADi's own AD of the whole transcription, on every task;
-- thread-parallel `solve_batch` and `MPCLayer` (workers=2) against the sequential
-  results, at closed-loop chain_mass states with input bounds active;
+- parallel `solve_batch` and `MPCLayer` (workers=2, threads and worker processes) against the
+  sequential results, at closed-loop chain_mass states with input bounds active; the worker
+  processes' active sets, a dead worker, new workers for new solver settings;
 - the buffered nlpsol call: per-call statistics (not summed over calls) and failure handling.
 """
 
@@ -107,7 +108,8 @@ def closed_loop_batch(mpc, env, n: int, seed: int):
     return np.array(S), warm
 
 
-def test_threaded_batch_and_backward_equal_sequential():
+@pytest.mark.parametrize("backend", mpc_core.PARALLEL_BACKENDS)
+def test_parallel_batch_and_backward_equal_sequential(backend):
     mpc = envs.make_mpc("chain_mass", n_mass=3, N=8)
     env = envs.make_env("chain_mass", n_mass=3)
     S, warm = closed_loop_batch(mpc, env, 24, seed=5)
@@ -115,13 +117,15 @@ def test_threaded_batch_and_backward_equal_sequential():
     assert any(np.any(np.isclose(sol.u0, mpc.ocp.u_lb) | np.isclose(sol.u0, mpc.ocp.u_ub)) for sol in seq), \
         "no sampled state has an input at its bound"
     for _ in range(3):  # repeated: a race between the threads' solvers would show as a mismatch
-        par = mpc.solve_batch(S, warm_starts=warm, workers=2)
+        par = mpc.solve_batch(S, warm_starts=warm, workers=2, backend=backend)
         for a, b in zip(seq, par):
             assert (a.success, a.iterations) == (b.success, b.iterations)
             np.testing.assert_array_equal(a.w, b.w)
+            np.testing.assert_array_equal(a.lam_g, b.lam_g)
+    assert (mpc._processes is not None) == (backend == "processes")
     outputs = []
     for workers in (1, 2):
-        layer = mpc_core.MPCLayer(mpc, workers=workers)
+        layer = mpc_core.MPCLayer(mpc, workers=workers, backend=backend)
         obs = torch.as_tensor(S).requires_grad_()
         theta = torch.as_tensor(mpc.theta).requires_grad_()
         v = torch.as_tensor(np.random.default_rng(0).standard_normal((len(S), mpc.nu)))
@@ -132,8 +136,69 @@ def test_threaded_batch_and_backward_equal_sequential():
         outputs.append((*grad_policy, theta.grad.clone(), obs.grad.clone()))
     mpc.close()
     for a, b in zip(*outputs):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert outputs[0][0].abs().max() > 0
+
+
+@pytest.fixture(scope="module")
+def cold_linear_batch():
+    """linear_system (N = 40, sqp_hpipm_direct) and 32 cold states uniform in its state bounds: most
+    of their adjoints take the sparse LU (a kept state row whose slack sits at 0), some are polished."""
+    from envs import linear_system
+    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    S = np.random.default_rng(3).uniform(linear_system.S_LB, linear_system.S_UB, size=(32, 2))
+    yield mpc, S
+    mpc.close()
+
+
+def test_process_vjps_bring_back_their_active_sets(cold_linear_batch):
+    mpc, S = cold_linear_batch
+    V = np.random.default_rng(4).standard_normal((len(S), mpc.nu))
+    seq = mpc.solve_batch(S)
+    G_seq = np.array([mpc.policy_vjps(sol, v)[0] for sol, v in zip(seq, V)])
+    par = mpc.solve_batch(S, workers=2, backend="processes")
+    G_par, Gs_par = mpc.policy_vjps_batch(par, V, workers=2, backend="processes")
+    assert mpc._processes is not None
+    np.testing.assert_array_equal(G_par, G_seq)
+    np.testing.assert_array_equal(Gs_par, np.array([mpc.policy_vjps(sol, v)[1] for sol, v in zip(seq, V)]))
+    flags = [(a._kkt.polished, a._kkt.riccati_singular, a._kkt.degenerate) for a in seq]
+    assert [(b._kkt.polished, b._kkt.riccati_singular, b._kkt.degenerate) for b in par] == flags
+    assert sum(f[1] for f in flags) >= len(S) // 4 and any(f[0] for f in flags), "no sparse-LU or polished sample"
+    # a second VJP of the same solutions (here, in this process) starts from the returned active set
+    np.testing.assert_array_equal(mpc.policy_vjps_batch(par, V)[0], G_seq)
+
+
+def test_dead_worker_process_hands_its_items_back(cold_linear_batch):
+    mpc, S = cold_linear_batch
+    seq = mpc.solve_batch(S)
+    mpc.solve_batch(S, workers=2, backend="processes")
+    mpc._processes[0].process.kill()  # the worker dies
+    with pytest.warns(RuntimeWarning, match="MPC worker process failed"):
+        par = mpc.solve_batch(S, workers=2, backend="processes")
+    for a, b in zip(seq, par):
+        np.testing.assert_array_equal(a.w, b.w)
+    assert mpc._processes is None and mpc._processes_failed
+    again = mpc.solve_batch(S, workers=2, backend="processes")  # threads from now on
+    np.testing.assert_array_equal(again[-1].w, seq[-1].w)
+    mpc._processes_failed = False
+
+
+def test_worker_processes_follow_solver_settings(cold_linear_batch):
+    mpc, S = cold_linear_batch
+    mpc.solve_batch(S, workers=2, backend="processes")
+    first = mpc._processes
+    mpc.solve_batch(S, workers=2, backend="processes")
+    assert mpc._processes is first  # kept between calls
+    tol = mpc.tol
+    mpc.tol = 1e-3
+    loose = mpc.solve_batch(S, workers=2, backend="processes")
+    assert mpc._processes is not first  # new workers, forked with the new tolerance
+    np.testing.assert_array_equal(loose[-1].w, mpc.solve(S[-1]).w)
+    mpc.tol = tol
+    with pytest.raises(ValueError, match="unknown parallel backend 'ray'"):
+        mpc.solve_batch(S, workers=2, backend="ray")
+    with pytest.raises(ValueError, match="unknown parallel backend"):
+        mpc_core.MPCLayer(mpc, backend="process")
 
 
 def test_buffered_solver_reports_each_calls_own_statistics():
