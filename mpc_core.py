@@ -10,9 +10,10 @@ come analytically from the primal-dual solution:
   active set (`MPC.active_set`: multipliers cleaned, stage-0 constraints on x_0 = s treated
   as constants, ambiguous solutions polished by a Newton step). The KKT system is assembled
   from per-stage blocks and solved by a Riccati recursion, one adjoint solve per direction
-  (`policy_vjp`) or per input (`policy_jacobian`); a singular stage block falls back to a
-  sparse LU of the full system, regularized if the system is singular, and such degenerate
-  gradients are counted (`MPC.degenerate_gradients`, `Solution.degenerate`).
+  (`policy_vjp`) or per input (`policy_jacobian`); a singular stage block falls back to an
+  LU of the full system (banded in the stage order; sparse and regularized if the system is
+  singular), and such degenerate gradients are counted (`MPC.degenerate_gradients`,
+  `Solution.degenerate`).
 
 Per-stage Functions are compiled to C when a compiler is available and cached on disk.
 
@@ -41,6 +42,7 @@ from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
+import scipy.linalg.lapack as lapack
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
@@ -68,6 +70,10 @@ REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver'
 ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT solve as ill-conditioned
 REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix
 REFINEMENT_STEPS = 5  # iterative-refinement steps after a regularized solve
+# In the stage order of the unknowns the KKT matrix is banded; LAPACK's banded LU (partial pivoting)
+# factorized and solved it faster than SuperLU on every task here: 1.4x at half-width 14
+# (linear_system, N = 40) to 2.4x (chain_mass n_mass 3, 29) and 1.4x at 65 (n_mass 5, N = 40)
+BAND_MAX_HALF_WIDTH = 80  # wider bands take SuperLU (the banded LU's cost grows as n·width²)
 # Parallel batches (MPC.solve_batch, MPC.policy_vjps_batch): threads, or worker processes forked from
 # this one. Processes pay where Python holds the GIL for most of an item's time (sqp_hpipm_direct, the
 # sparse-LU backward: linear_system's batch 1.4-1.9x as fast on 2 processes, 1.1x on 2 threads), not
@@ -290,7 +296,7 @@ class ActiveSet:
         degenerate: the KKT matrix was singular or ill-conditioned, or polishing found no
             consistent active set: gradients at this solution are best-effort (counted);
         riccati_singular: a stage block of the Riccati recursion was singular, so the
-            adjoint solves take the sparse LU of the full matrix.
+            adjoint solves take the LU of the full matrix.
     """
 
     free: np.ndarray
@@ -299,8 +305,8 @@ class ActiveSet:
     lam_g: np.ndarray
     polished: bool = False
     degenerate: bool = False
-    matrix: Any = None  # the full masked KKT matrix (fallback path), once assembled
-    full_lu: Any = None  # its sparse LU
+    matrix: Any = None  # the full masked KKT matrix (fallback path) if SuperLU factorized it
+    full_lu: Any = None  # the LU of the full masked KKT matrix (banded or sparse), once factorized
     regularized: bool = False  # full_lu factorizes the regularized matrix (K singular)
     counted: bool = False  # already counted in MPC.degenerate_gradients
     riccati_singular: bool = False
@@ -1049,8 +1055,8 @@ class MPC:
             residual = np.concatenate([
                 prob.stationarity_values(w, lam_g, sol.P)[0].ravel() * guess.free,
                 np.where(guess.keep_rows, g_val - target, 0.0)])
-            K = stages.matrix(stages.blocks(w, lam_g, sol.P), guess.mask)
-            step, _ = _solve_kkt(K, -residual, prob.nw)
+            K, lu, regularized = stages.factorization(stages.blocks(w, lam_g, sol.P), guess.mask)
+            step, _ = _refined_solve(K, lu, -residual, regularized)
             w_new, lam_new = w + step[:prob.nw], lam_g + step[prob.nw:]
             g_new = prob.constraint_values(w_new, sol.P)[0].ravel()
             lam_x = -prob.stationarity_values(w_new, lam_new, sol.P)[0].ravel() * ~guess.free
@@ -1082,17 +1088,17 @@ class MPC:
         """Factorize the full masked KKT matrix of `sol` (stage-wise assembly) once; a singular
         matrix is regularized (and the solution marked degenerate)."""
         kkt = self.active_set(sol)
-        if kkt.matrix is None:
-            prob = self._problems[sol.kind]
-            stages = prob.stage_kkt(self.jit)
-            kkt.matrix = stages.matrix(stages.blocks(kkt.w, kkt.lam_g, sol.P), kkt.mask)
-            kkt.full_lu, kkt.regularized = _factorize(kkt.matrix, prob.nw)
+        if kkt.full_lu is None:
+            stages = self._problems[sol.kind].stage_kkt(self.jit)
+            kkt.matrix, kkt.full_lu, kkt.regularized = stages.factorization(stages.blocks(kkt.w, kkt.lam_g, sol.P),
+                                                                            kkt.mask)
         return kkt
 
     def _policy_sensitivity(self, sol: Solution, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((Vᵀ∂π/∂θ)ᵀ (n_theta, m), (Vᵀ∂π/∂s)ᵀ (nx, m)) for V (nu, m), from one adjoint solve
-        y = K⁻¹ E V: the Riccati recursion (compiled when self.jit), else the sparse LU of the
-        full masked matrix, regularized if singular or ill-conditioned (counted as degenerate).
+        y = K⁻¹ E V: the Riccati recursion (compiled when self.jit), else the LU of the full
+        masked matrix (banded, or sparse and regularized if singular; `_StageKKT.factorization`),
+        a singular or ill-conditioned one counted as degenerate.
         Zeros for failed solves, Q-solutions (u0 = a is fixed) and u0 at active bounds."""
         m = V.shape[1]
         zeros = (np.zeros((self.n_theta, m)), np.zeros((self.nx, m)))
@@ -1113,9 +1119,9 @@ class MPC:
                 result = g_theta, g_s
             else:
                 kkt.riccati_singular = True
-        if result is None:  # a singular stage block: the sparse LU of the full matrix
+        if result is None:  # a singular stage block: the LU of the full matrix
             kkt = self._full_factorization(sol)
-            rhs = np.zeros((kkt.matrix.shape[0], m))
+            rhs = np.zeros((stages.n, m))
             rhs[rows[sel]] = V[sel]
             y, ill = _refined_solve(kkt.matrix, kkt.full_lu, rhs, kkt.regularized)
             kkt.degenerate = kkt.degenerate or ill
@@ -1897,8 +1903,8 @@ class _StageKKT:
         self._jit, self._pipelines = jit, {}
         stage = _stage_function("stage_kkt", [z, lam, th, pp, c], [_nonzeros(H), _nonzeros(J)], jit)
         terminal = _stage_function("terminal_kkt", [zN, lamN, th, pp, c], [_nonzeros(HN), _nonzeros(JN)], jit)
-        stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [adj], jit)
-        terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [adjN], jit)
+        stage_adj = _stage_function("stage_adj", [z, lam, th, pp, c, dz, dlam], [ca.densify(adj)], jit)
+        terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [ca.densify(adjN)], jit)
         self.stage_map = stage.map(N)
         self._stage_map_values, self._terminal_values = _BufferedFunction(self.stage_map), _BufferedFunction(terminal)
         # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
@@ -1909,8 +1915,9 @@ class _StageKKT:
         self.terminal_fg = _stage_function("terminal_fg", [zN, th, pp, c],
                                            [objN, ca.gradient(objN, zN), consN, _nonzeros(JN)], jit)
         self.cost_offset = ca.Function("cost_offset", [th, ocp.p_flat], [ocp.cost_offset])
-        self.stage_adj, self._adjoint_maps = stage_adj, {}  # maps over N·m stage-columns, by m
+        self.stage_adj, self._adjoint_maps = stage_adj, {}  # buffered maps over N·m stage-columns, by m
         self.terminal, self.terminal_adj = terminal, terminal_adj
+        self._terminal_adj_values = _BufferedFunction(terminal_adj)
         self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
         self.discountN = ocp.gamma**N
         self.theta_in_P, self.p_in_P, self.p_stage_in_P = prob.theta_in_P, prob.p_in_P, prob.p_stage_in_P
@@ -1974,6 +1981,46 @@ class _StageKKT:
         self.indices = (unique % self.n).astype(np.int32)
         self.indptr = np.searchsorted(unique // self.n, np.arange(self.n + 1)).astype(np.int32)
         self.diag_sign = np.concatenate([np.ones(nw), -np.ones(ng)])
+        self._band_structure(prob, N)
+
+    def _band_structure(self, prob: _Transcription, N: int) -> None:
+        """The stage order of the unknowns (stage k: x_k, [x_0 - s], u_k, [u_0 - a], σ_k, h_k rows,
+        gap_k rows; then x_N, σ_N, h_N rows), the half-widths (kl, ku) of K in that order, and
+        where each entry of `matrix` lands in LAPACK's band storage (2·kl + ku + 1, n)."""
+        nw = self.nw
+        order = [np.asarray(prob.idx_x[0]), nw + self.idx_s, np.asarray(prob.idx_u[0]), nw + self.idx_a]
+        order += [np.asarray(prob.idx_sig[0]), nw + np.asarray(prob.idx_h[0]), nw + np.asarray(prob.idx_gap[0])]
+        for k in range(1, N):
+            order += [np.asarray(prob.idx_x[k]), np.asarray(prob.idx_u[k]), np.asarray(prob.idx_sig[k]),
+                      nw + np.asarray(prob.idx_h[k]), nw + np.asarray(prob.idx_gap[k])]
+        order += [np.asarray(prob.idx_x[N]), np.asarray(prob.idx_sigN), nw + np.asarray(prob.idx_hN)]
+        order = np.concatenate(order).astype(int)
+        if not np.array_equal(np.sort(order), np.arange(self.n)):
+            raise AssertionError("the stage order must hold every unknown once")
+        position = np.empty(self.n, int)
+        position[order] = np.arange(self.n)
+        diag = np.arange(self.n)
+        rows = position[np.concatenate([self.entry_rows, diag])]
+        cols = position[np.concatenate([self.entry_cols, diag])]
+        kl, ku = int(np.max(rows - cols)), int(np.max(cols - rows))
+        self.band_order, self.band_half_widths = order, (kl, ku)
+        self._band_slot = (kl + ku + rows - cols) * self.n + cols  # flat index into the band storage
+        self.banded = max(kl, ku) <= BAND_MAX_HALF_WIDTH
+
+    def factorization(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> tuple[sp.csc_matrix | None, Any, bool]:
+        """(K or None, LU, regularized) of the masked KKT matrix of `blocks` (see `matrix`): the
+        banded LU in the stage order when the band is narrow and the matrix not singular (K is
+        then not assembled: None), else SuperLU of K (`_factorize`). Solve with `_refined_solve`."""
+        if self.banded:
+            kl, ku = self.band_half_widths
+            ab = np.bincount(self._band_slot, weights=self._entry_values(blocks, mask),
+                             minlength=(2 * kl + ku + 1) * self.n).reshape(2 * kl + ku + 1, self.n)
+            lu, pivots, info = lapack.dgbtrf(ab, kl, ku, overwrite_ab=1)
+            if info == 0:
+                return None, _BandedLU(lu, pivots, kl, ku, self.band_order), False
+        K = self.matrix(blocks, mask)
+        lu, regularized = _factorize(K, self.nw)
+        return K, lu, regularized
 
     def hessian_function(self, upper: bool) -> ca.Function:
         """Hessian of the Lagrangian lam_f·f + lam_gᵀg w.r.t. w from the (compiled) stage blocks,
@@ -2169,12 +2216,15 @@ class _StageKKT:
 
     def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
         """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
+        data = np.bincount(self.slot, weights=self._entry_values(blocks, mask), minlength=self.indices.size)
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def _entry_values(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> np.ndarray:
+        """The values of K's entries (entry_rows, entry_cols), then of its diagonal's mask terms."""
         Hv, Jv, HNv, JNv = blocks
         values = np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
         entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
-        data = np.bincount(self.slot, weights=np.concatenate([entries, self.diag_sign * (1.0 - mask)]),
-                           minlength=self.indices.size)
-        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        return np.concatenate([entries, self.diag_sign * (1.0 - mask)])
 
     def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), one
@@ -2183,16 +2233,17 @@ class _StageKKT:
         N, m = self.var_idx.shape[1], Y.shape[1]
         if m not in self._adjoint_maps:
             with _BUILD_LOCK:
-                self._adjoint_maps.setdefault(m, self.stage_adj.map(N * m))
+                self._adjoint_maps.setdefault(m, _BufferedFunction(self.stage_adj.map(N * m)))
         Y_w, Y_l = Y[:self.nw], Y[self.nw:]
-        out = self._adjoint_maps[m](
-            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)), th, np.tile(PL[:, :N], (1, m)),
-            np.tile(self.discount, (1, m)), np.hstack([Y_w[self.var_idx, j] for j in range(m)]),
-            np.hstack([Y_l[self.con_idx, j] for j in range(m)]))
-        grad = np.asarray(out).reshape(-1, m, N).sum(axis=2)
+        (out,) = self._adjoint_maps[m](
+            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)),
+            np.repeat(th[:, None], N * m, axis=1),  # the map's buffer takes every column's copy
+            np.tile(PL[:, :N], (1, m)), np.tile(self.discount, (1, m)),
+            np.hstack([Y_w[self.var_idx, j] for j in range(m)]), np.hstack([Y_l[self.con_idx, j] for j in range(m)]))
+        grad = out.reshape(-1, m, N).sum(axis=2)
         for j in range(m):
-            grad[:, j] += np.asarray(self.terminal_adj(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN,
-                                                       Y_w[self.varN_idx, j], Y_l[self.conN_idx, j])).ravel()
+            grad[:, j] += self._terminal_adj_values(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN,
+                                                    Y_w[self.varN_idx, j], Y_l[self.conN_idx, j])[0].ravel()
         return grad
 
 
@@ -2382,10 +2433,18 @@ def _refined_solve(K: sp.csc_matrix, lu: Any, rhs: np.ndarray, regularized: bool
     return y, regularized or ill
 
 
-def _solve_kkt(K: sp.csc_matrix, rhs: np.ndarray, n_primal: int) -> tuple[np.ndarray, bool]:
-    """Solve K y = rhs by `_factorize` and `_refined_solve`: (y, degenerate)."""
-    lu, regularized = _factorize(K, n_primal)
-    return _refined_solve(K, lu, rhs, regularized)
+class _BandedLU:
+    """LAPACK's LU with partial pivoting (dgbtrf) of a banded matrix in the order `order`:
+    solve(rhs) solves the original system, rhs (n,) or (n, m) (SuperLU's interface)."""
+
+    def __init__(self, lu: np.ndarray, pivots: np.ndarray, kl: int, ku: int, order: np.ndarray) -> None:
+        self.lu, self.pivots, self.kl, self.ku, self.order = lu, pivots, kl, ku, order
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, rhs[self.order], self.pivots)
+        y = np.empty_like(x)
+        y[self.order] = x
+        return y
 
 
 # --------------------------------------------------------------------------------------

@@ -59,7 +59,7 @@ def test_stagewise_jac_fg_equals_casadi_ad_of_the_transcription(task):
 def test_buffered_backward_functions_equal_casadi_calls(task):
     """The numpy-buffer evaluations the sensitivities use (constraints, Lagrangian gradients, KKT
     stage blocks) give bitwise the numbers of plain CasADi calls, on both problems, at points off
-    the solution."""
+    the solution; the θ-adjoint (stage-wise, buffered) equals AD of the whole transcription."""
     mpc, sol, P = solved_with_action(task)
     rng = np.random.default_rng(2)
     for kind in ("V", "Q"):
@@ -78,6 +78,13 @@ def test_buffered_backward_functions_equal_casadi_calls(task):
         HNv, JNv = stages.terminal(w[stages.varN_idx], lam_g[stages.conN_idx], th, PL[:, N], stages.discountN)
         for ours, theirs in zip(stages.blocks(w, lam_g, P), (Hv, Jv, HNv, JNv)):
             np.testing.assert_array_equal(ours, np.array(theirs).reshape(ours.shape), err_msg=f"{task} {kind}: blocks")
+        # the θ-adjoint of the sparse-LU path, Yᵀ∂(KKT residual)/∂θ, against AD of the whole transcription
+        P_sym = ca.MX.sym("P", P.size)
+        residual = ca.vertcat(prob.stationarity(w, lam_g, P_sym), prob.constraints(w, P_sym)[0])
+        jac_theta = ca.Function("residual_jacobian", [P_sym], [ca.jacobian(residual, P_sym)])(P).full()[:, prob.theta_in_P]
+        Y = rng.standard_normal((prob.nw + prob.ng, 2))
+        np.testing.assert_allclose(stages.theta_adjoint(w, lam_g, P, Y), jac_theta.T @ Y, rtol=1e-10, atol=1e-10,
+                                   err_msg=f"{task} {kind}: theta_adjoint")
 
 
 @pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])
@@ -166,6 +173,35 @@ def test_process_vjps_bring_back_their_active_sets(cold_linear_batch):
     assert sum(f[1] for f in flags) >= len(S) // 4 and any(f[0] for f in flags), "no sparse-LU or polished sample"
     # a second VJP of the same solutions (here, in this process) starts from the returned active set
     np.testing.assert_array_equal(mpc.policy_vjps_batch(par, V)[0], G_seq)
+
+
+@pytest.mark.parametrize("task", ["linear_system", "chain_mass", "cstr"])
+def test_banded_lu_solves_the_kkt_system_as_superlu(task, cold_linear_batch):
+    """The full-matrix fallback (banded LU in the stage order) against SuperLU of the assembled
+    matrix, at solutions whose Riccati recursion met a singular stage block (linear_system, cstr)."""
+    if task == "linear_system":
+        mpc, S = cold_linear_batch
+        sols = mpc.solve_batch(S[:12])
+    else:
+        mpc = envs.make_mpc(task, **TASK_SIZES[task])
+        sols = []
+        for seed in range(4):
+            s, p_stage = reset_state(task, mpc, seed)
+            sols.append(mpc.solve(s, p_stage=p_stage))
+    stages = mpc.transcription("V").stage_kkt(mpc.jit)
+    assert stages.banded
+    rng = np.random.default_rng(5)
+    for sol in sols:
+        mpc.policy_vjps(sol, np.ones(mpc.nu))
+        kkt = sol._kkt
+        blocks = stages.blocks(kkt.w, kkt.lam_g, sol.P)
+        K, lu, regularized = stages.factorization(blocks, kkt.mask)
+        assert K is None and not regularized  # the banded path
+        rhs = rng.standard_normal((stages.n, 2))
+        reference = mpc_core.spla.splu(stages.matrix(blocks, kkt.mask)).solve(rhs)
+        np.testing.assert_allclose(lu.solve(rhs), reference, rtol=1e-9, atol=1e-9 * np.abs(reference).max())
+    if task != "chain_mass":
+        assert any(sol._kkt.riccati_singular for sol in sols)
 
 
 def test_dead_worker_process_hands_its_items_back(cold_linear_batch):
