@@ -794,8 +794,8 @@ class MPC:
         workers > 1 spreads the solves over that many threads (backend "threads": CasADi's
         solvers release the GIL while they solve; each thread has its own solver instances), or
         over this process and workers - 1 worker processes (backend "processes", see
-        `_process_map`; batches of fewer than PROCESS_MIN_ITEMS per worker stay in this process),
-        in contiguous chunks. Processes pay when Python holds the GIL for most of a solve
+        `_process_map`; batches of fewer than PROCESS_MIN_ITEMS per worker stay in this process).
+        Processes pay when Python holds the GIL for most of a solve
         (sqp_hpipm_direct, whose loop is Python; see PARALLEL_BACKENDS).
         """
         self._check_backend(backend)
@@ -849,7 +849,9 @@ class MPC:
 
     def _process_map(self, method: str, items: Sequence[tuple], workers: int) -> list:
         """[getattr(self, method)(*item) for item in items] over this process and workers - 1
-        worker processes, in contiguous chunks (this process takes the first).
+        worker processes, each taking every workers-th item (this process from the first):
+        neighbouring items often cost alike (a batch of linear_system states from its bounds:
+        one half 1.6x the other), so strides balance the work better than contiguous chunks.
 
         The workers are forked from this process on first use and kept: each has a copy of this
         MPC as it was then (its solvers included), so every input a solve depends on travels
@@ -858,7 +860,7 @@ class MPC:
         results are pickled (a linear_system N = 40 Solution is ~10 kB). Runs in this process
         alone when workers ≤ 1, the batch has fewer than PROCESS_MIN_ITEMS items per worker,
         the platform has no fork, or in a worker itself. A worker that dies or raises hands its
-        chunk back to this process, with a warning; this MPC then uses threads.
+        items back to this process, with a warning; this MPC then uses threads.
         """
         items = list(items)
         workers = max(1, min(int(workers), len(items) // PROCESS_MIN_ITEMS))
@@ -867,7 +869,7 @@ class MPC:
         if workers == 1 or os.getpid() != self._owner_pid:
             return [getattr(self, method)(*item) for item in items]
         pool = self._worker_processes(workers - 1)
-        chunks = np.array_split(np.arange(len(items)), workers)
+        chunks = [np.arange(j, len(items), workers) for j in range(workers)]
         sent = []
         for worker, chunk in zip(pool, chunks[1:]):
             try:
@@ -875,19 +877,23 @@ class MPC:
                 sent.append(worker)
             except Exception as err:  # its pipe is closed: the worker died
                 sent.append(err)
-        results = [getattr(self, method)(*items[i]) for i in chunks[0]]
+        results: list = [None] * len(items)
+        for i in chunks[0]:
+            results[i] = getattr(self, method)(*items[i])
         for chunk, worker in zip(chunks[1:], sent):
             try:
                 if isinstance(worker, Exception):
                     raise worker
-                results += worker.result()
+                for i, result in zip(chunk, worker.result(), strict=True):
+                    results[i] = result
             except Exception as err:  # the worker died or raised
                 if not self._processes_failed:
                     warnings.warn(f"an MPC worker process failed ({err!r}); its {len(chunk)} items are "
                                   "solved in this process, and this MPC uses threads from now on",
                                   RuntimeWarning, stacklevel=3)
                 self._processes_failed = True
-                results += [getattr(self, method)(*items[i]) for i in chunk]
+                for i in chunk:
+                    results[i] = getattr(self, method)(*items[i])
         if self._processes_failed:
             self.close()
         return results
@@ -1345,8 +1351,10 @@ class _WorkerProcess:
 def _worker_loop(conn: Any, mpc_id: int) -> None:
     """The body of a _WorkerProcess: receive (method, items), send back (True, results) or
     (False, the error), until None or the parent's end closes."""
+    import gc
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    gc.freeze()  # the objects inherited from the parent: the collector leaves them alone (and unwritten)
     mpc = _FORKED_MPCS[mpc_id]
     while True:
         try:
