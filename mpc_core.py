@@ -71,13 +71,13 @@ ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT sol
 REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix
 REFINEMENT_STEPS = 5  # iterative-refinement steps after a regularized solve
 # In the stage order of the unknowns the KKT matrix is banded; LAPACK's banded LU (partial pivoting)
-# factorized and solved it faster than SuperLU on every task here: 1.4x at half-width 14
-# (linear_system, N = 40) to 2.4x (chain_mass n_mass 3, 29) and 1.4x at 65 (n_mass 5, N = 40)
+# factorized and solved it 1.4-2.9x as fast as SuperLU on every task here (half-widths 8-65;
+# linear_system N = 40: 14, 1.4x; chain_mass n_mass 5, N = 40: 65, 1.4x)
 BAND_MAX_HALF_WIDTH = 80  # wider bands take SuperLU (the banded LU's cost grows as n·width²)
 # Parallel batches (MPC.solve_batch, MPC.policy_vjps_batch): threads, or worker processes forked from
 # this one. Processes pay where Python holds the GIL for most of an item's time (sqp_hpipm_direct, the
-# sparse-LU backward: linear_system's batch 1.4-1.9x as fast on 2 processes, 1.1x on 2 threads), not
-# where CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
+# full-LU backward: linear_system's batch 1.5x as fast on 2 processes, 1.1x on 2 threads), not where
+# CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
 PARALLEL_BACKENDS = ("threads", "processes")
 PROCESS_MIN_ITEMS = 8  # items per worker below which a batch stays in this process (a round trip is ~1 ms)
 FORK_AVAILABLE = "fork" in multiprocessing.get_all_start_methods()
