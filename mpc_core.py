@@ -23,6 +23,7 @@ MPC (solvers, solve/solve_batch, sensitivities), MPCLayer (torch); internals aft
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import dataclasses
 import hashlib
@@ -31,6 +32,7 @@ import multiprocessing
 import os
 import pickle
 import platform
+import queue
 import shutil
 import subprocess
 import tempfile
@@ -80,6 +82,7 @@ BAND_MAX_HALF_WIDTH = 80  # wider bands take SuperLU (the banded LU's cost grows
 # CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
 PARALLEL_BACKENDS = ("threads", "processes")
 PROCESS_MIN_ITEMS = 8  # items per worker below which a batch stays in this process (a round trip is ~1 ms)
+PROCESS_MIN_CHUNK, PROCESS_MAX_CHUNK = 4, 16  # items sent to a worker process at a time (see _process_map)
 FORK_AVAILABLE = "fork" in multiprocessing.get_all_start_methods()
 # CasADi's symbolic construction is not thread-safe: every Function built on first use (solvers,
 # stage blocks, sensitivity pipelines) is built while holding this lock
@@ -849,9 +852,11 @@ class MPC:
 
     def _process_map(self, method: str, items: Sequence[tuple], workers: int) -> list:
         """[getattr(self, method)(*item) for item in items] over this process and workers - 1
-        worker processes, each taking every workers-th item (this process from the first):
-        neighbouring items often cost alike (a batch of linear_system states from its bounds:
-        one half 1.6x the other), so strides balance the work better than contiguous chunks.
+        worker processes, scheduled dynamically: the workers get contiguous chunks that shrink
+        as the batch runs out (guided scheduling, PROCESS_MIN_CHUNK to PROCESS_MAX_CHUNK items), each holding
+        up to two (one to work on, one waiting in its pipe), and this process takes the next item
+        itself, serving the workers after each. So whoever runs faster does more: on this 2-core
+        VM one core ran these solves up to 2x as fast as the other.
 
         The workers are forked from this process on first use and kept: each has a copy of this
         MPC as it was then (its solvers included), so every input a solve depends on travels
@@ -868,32 +873,56 @@ class MPC:
             return self.parallel_map(lambda item: getattr(self, method)(*item), items, workers)
         if workers == 1 or os.getpid() != self._owner_pid:
             return [getattr(self, method)(*item) for item in items]
-        pool = self._worker_processes(workers - 1)
-        chunks = [np.arange(j, len(items), workers) for j in range(workers)]
-        sent = []
-        for worker, chunk in zip(pool, chunks[1:]):
-            try:
-                worker.submit(method, [items[i] for i in chunk])
-                sent.append(worker)
-            except Exception as err:  # its pipe is closed: the worker died
-                sent.append(err)
+        pool = list(self._worker_processes(workers - 1))
         results: list = [None] * len(items)
-        for i in chunks[0]:
-            results[i] = getattr(self, method)(*items[i])
-        for chunk, worker in zip(chunks[1:], sent):
+        start = 0
+        inflight: dict[_WorkerProcess, collections.deque] = {worker: collections.deque() for worker in pool}
+
+        def next_chunk() -> range:
+            nonlocal start
+            size = min(max(PROCESS_MIN_CHUNK, (len(items) - start) // (4 * workers)), PROCESS_MAX_CHUNK)
+            chunk = range(start, min(start + size, len(items)))
+            start = chunk.stop
+            return chunk
+
+        def run_here(chunk: range) -> None:
+            for i in chunk:
+                results[i] = getattr(self, method)(*items[i])
+
+        def fail(worker: _WorkerProcess, err: Exception) -> None:
+            """Take the worker's chunks back and stop using it."""
+            if not self._processes_failed:
+                warnings.warn(f"an MPC worker process failed ({err!r}); its items are solved in this process, "
+                              "and this MPC uses threads from now on", RuntimeWarning, stacklevel=4)
+            self._processes_failed = True
+            pool.remove(worker)
+            for chunk in inflight.pop(worker):
+                run_here(chunk)
+
+        def serve(worker: _WorkerProcess, wait: bool) -> None:
+            """Read the worker's finished chunks (all of them if `wait`) and top it up to two."""
             try:
-                if isinstance(worker, Exception):
-                    raise worker
-                for i, result in zip(chunk, worker.result(), strict=True):
-                    results[i] = result
+                while inflight[worker] and (wait or worker.ready()):
+                    chunk = inflight[worker][0]
+                    for i, result in zip(chunk, worker.result(), strict=True):
+                        results[i] = result
+                    inflight[worker].popleft()
+                while not wait and len(inflight[worker]) < 2 and start < len(items):
+                    chunk = next_chunk()
+                    inflight[worker].append(chunk)
+                    worker.submit(method, [items[i] for i in chunk])
             except Exception as err:  # the worker died or raised
-                if not self._processes_failed:
-                    warnings.warn(f"an MPC worker process failed ({err!r}); its {len(chunk)} items are "
-                                  "solved in this process, and this MPC uses threads from now on",
-                                  RuntimeWarning, stacklevel=3)
-                self._processes_failed = True
-                for i in chunk:
-                    results[i] = getattr(self, method)(*items[i])
+                fail(worker, err)
+
+        for worker in list(pool):
+            serve(worker, wait=False)
+        while start < len(items):  # this process takes one item at a time, serving the workers in between
+            start += 1
+            run_here(range(start - 1, start))
+            for worker in list(pool):
+                serve(worker, wait=False)
+        for worker in list(pool):
+            serve(worker, wait=True)
         if self._processes_failed:
             self.close()
         return results
@@ -1118,7 +1147,8 @@ class MPC:
             return zeros
         stages = prob.stage_kkt(self.jit)
         result = None
-        if not kkt.riccati_singular:  # Riccati, unless an earlier call found a singular stage block
+        kkt.riccati_singular = kkt.riccati_singular or stages.singular_stage_block(kkt.keep_rows, kkt.free)
+        if not kkt.riccati_singular:  # Riccati, unless a stage block is singular
             fn = stages.compiled_sensitivity(m)
             g_theta, g_s = fn(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], V)
             if np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)):
@@ -1288,13 +1318,14 @@ class MPCLayer(torch.nn.Module):
 
 
 class _WorkerProcess:
-    """A process forked from this one that runs methods of its copy of an MPC on lists of items,
-    one request at a time, over a pipe (MPC._process_map). It ignores Ctrl-C (the parent handles
-    it) and ends with the parent (daemon) or on `close`.
+    """A process forked from this one that runs methods of its copy of an MPC on lists of items
+    over a pipe (MPC._process_map): requests are answered one at a time, in order, and several
+    may be outstanding (`pending`). It ignores Ctrl-C (the parent handles it) and ends with the
+    parent (daemon) or on `close`.
 
-    A request is written to the pipe by a helper thread: a pipe holds 64 kB, so writing the
-    ~1 MB of 128 Solutions waits for the worker to read them, and the caller can meanwhile
-    work on its own chunk (the write releases the GIL)."""
+    Requests are written to the pipe by a helper thread: a pipe holds 64 kB, so writing the
+    Solutions of a chunk waits for the worker to read them, and the caller can meanwhile work on
+    its own chunk (the write releases the GIL)."""
 
     POLL_S = 1.0  # how often `result` checks that the process is still alive while it waits
 
@@ -1305,29 +1336,35 @@ class _WorkerProcess:
                                        name="mpc-worker")
         self.process.start()
         child_end.close()
-        self._sender: threading.Thread | None = None
+        self.pending = 0  # requests sent whose results have not been read
+        self.items_sent = 0  # items of all requests so far
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._send_error: BaseException | None = None
+        self._sender = threading.Thread(target=self._send_loop, name="mpc-worker-send", daemon=True)
+        self._sender.start()
 
-    def submit(self, method: str, items: list[tuple]) -> None:
-        payload = pickle.dumps((method, items), protocol=pickle.HIGHEST_PROTOCOL)
-
-        def send() -> None:
+    def _send_loop(self) -> None:
+        while (payload := self._outbox.get()) is not None:
             try:
                 self.conn.send_bytes(payload)
             except BaseException as err:  # the worker is gone: reported by result()
                 self._send_error = err
 
-        self._send_error = None
-        self._sender = threading.Thread(target=send, name="mpc-worker-send", daemon=True)
-        self._sender.start()
+    def submit(self, method: str, items: list[tuple]) -> None:
+        self._outbox.put(pickle.dumps((method, items), protocol=pickle.HIGHEST_PROTOCOL))
+        self.pending += 1
+        self.items_sent += len(items)
+
+    def ready(self) -> bool:
+        """Whether the oldest pending result can be read without waiting."""
+        return self.pending > 0 and self.conn.poll(0)
 
     def result(self) -> list:
-        if self._sender is not None:
-            self._sender.join()
-            self._sender = None
-        if self._send_error is not None:
-            raise RuntimeError(f"worker process {self.process.pid} did not take the request: {self._send_error!r}")
+        """The oldest pending request's results (waits for them)."""
+        self.pending -= 1
         while not self.conn.poll(self.POLL_S):
+            if self._send_error is not None:
+                raise RuntimeError(f"worker process {self.process.pid} did not take a request: {self._send_error!r}")
             if not self.process.is_alive():
                 raise RuntimeError(f"worker process {self.process.pid} died (exit code {self.process.exitcode})")
         ok, value = self.conn.recv()  # EOFError if it died while sending
@@ -1336,12 +1373,9 @@ class _WorkerProcess:
         return value
 
     def close(self) -> None:
-        if self._sender is not None:
-            self._sender.join()
-        try:
-            self.conn.send_bytes(pickle.dumps(None))
-        except (OSError, ValueError):  # already gone
-            pass
+        self._outbox.put(pickle.dumps(None))
+        self._outbox.put(None)
+        self._sender.join(timeout=5.0)
         self.process.join(timeout=5.0)
         if self.process.is_alive():
             self.process.terminate()
@@ -1923,9 +1957,8 @@ class _StageKKT:
         self.terminal_fg = _stage_function("terminal_fg", [zN, th, pp, c],
                                            [objN, ca.gradient(objN, zN), consN, _nonzeros(JN)], jit)
         self.cost_offset = ca.Function("cost_offset", [th, ocp.p_flat], [ocp.cost_offset])
-        self.stage_adj, self._adjoint_maps = stage_adj, {}  # buffered maps over N·m stage-columns, by m
+        self.stage_adj, self._adjoint_maps = stage_adj, {}  # theta_adjoint's Functions, by m
         self.terminal, self.terminal_adj = terminal, terminal_adj
-        self._terminal_adj_values = _BufferedFunction(terminal_adj)
         self.discount = (ocp.gamma ** np.arange(N)).reshape(1, N)
         self.discountN = ocp.gamma**N
         self.theta_in_P, self.p_in_P, self.p_stage_in_P = prob.theta_in_P, prob.p_in_P, prob.p_stage_in_P
@@ -1969,6 +2002,12 @@ class _StageKKT:
         self.idx_x, self.idx_s, self.idx_u0 = prob.idx_x, np.asarray(prob.idx_s), np.asarray(prob.idx_u[0])
         self.idx_a, self.idx_gap, self.idx_h, self.ng = np.asarray(prob.idx_a, int), prob.idx_gap, prob.idx_h, ng
         self.J_ij, self.JN_ij = (tuple(np.asarray(a, int) for a in m.sparsity().get_triplet()) for m in (J, JN))
+        ji, jj = self.J_ij
+        h_on_u = np.zeros(nh, bool)
+        h_on_u[ji[(ji >= nx) & (jj >= nx) & (jj < nx + nu)] - nx] = True
+        # the h rows that depend on no input, and their slacks, at every stage (see singular_stage_block)
+        self._pure_h_rows = np.asarray(prob.idx_h, int).reshape(N, nh)[:, ~h_on_u].ravel()
+        self._pure_h_slacks = np.asarray(prob.idx_sig, int).reshape(N, nh)[:, ~h_on_u].ravel()
         add_block(H.sparsity(), self.var_idx, self.var_idx, False)
         add_block(J.sparsity(), nw + self.con_idx, self.var_idx, True)
         add_block(HN.sparsity(), self.varN_idx[:, None], self.varN_idx[:, None], False)
@@ -2012,23 +2051,38 @@ class _StageKKT:
         cols = position[np.concatenate([self.entry_cols, diag])]
         kl, ku = int(np.max(rows - cols)), int(np.max(cols - rows))
         self.band_order, self.band_half_widths = order, (kl, ku)
-        self._band_slot = (kl + ku + rows - cols) * self.n + cols  # flat index into the band storage
+        self._band_rows, self._band_cols = rows, cols  # of each entry of _entry_values, in the stage order
         self.banded = max(kl, ku) <= BAND_MAX_HALF_WIDTH
 
     def factorization(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> tuple[sp.csc_matrix | None, Any, bool]:
         """(K or None, LU, regularized) of the masked KKT matrix of `blocks` (see `matrix`): the
-        banded LU in the stage order when the band is narrow and the matrix not singular (K is
-        then not assembled: None), else SuperLU of K (`_factorize`). Solve with `_refined_solve`."""
+        banded LU of its kept unknowns in the stage order when the band is narrow and the matrix
+        not singular (K is then not assembled: None), else SuperLU of K (`_factorize`). Solve
+        with `_refined_solve`. The masked unknowns are left out of the banded LU (a fixed slack
+        or a dropped row only has its ±1 on the diagonal): on linear_system most of them are, and
+        the kept block's band is about half as wide."""
         if self.banded:
-            kl, ku = self.band_half_widths
-            ab = np.bincount(self._band_slot, weights=self._entry_values(blocks, mask),
-                             minlength=(2 * kl + ku + 1) * self.n).reshape(2 * kl + ku + 1, self.n)
+            kept = mask[self.band_order] > 0.0
+            position = np.cumsum(kept) - 1  # in the kept unknowns' stage order
+            pair = kept[self._band_rows] & kept[self._band_cols]
+            rows, cols = position[self._band_rows[pair]], position[self._band_cols[pair]]
+            n_kept = int(kept.sum())
+            kl, ku = max(int(np.max(rows - cols, initial=0)), 0), max(int(np.max(cols - rows, initial=0)), 0)
+            ab = np.bincount((kl + ku + rows - cols) * n_kept + cols, weights=self._entry_values(blocks, mask)[pair],
+                             minlength=(2 * kl + ku + 1) * n_kept).reshape(2 * kl + ku + 1, n_kept)
             lu, pivots, info = lapack.dgbtrf(ab, kl, ku, overwrite_ab=1)
             if info == 0:
-                return None, _BandedLU(lu, pivots, kl, ku, self.band_order), False
+                masked = self.band_order[~kept]
+                return None, _BandedLU(lu, pivots, kl, ku, self.band_order[kept], masked, self.diag_sign[masked]), False
         K = self.matrix(blocks, mask)
         lu, regularized = _factorize(K, self.nw)
         return K, lu, regularized
+
+    def singular_stage_block(self, keep_rows: np.ndarray, free: np.ndarray) -> bool:
+        """Whether the Riccati recursion meets a singular stage block at this active set: a kept
+        h row that depends on no input, with its slack at its bound, is a zero row of that
+        stage's G_k (see `_riccati_steps`). Other singular blocks show as non-finite results."""
+        return bool(np.any(keep_rows[self._pure_h_rows] & ~free[self._pure_h_slacks]))
 
     def hessian_function(self, upper: bool) -> ca.Function:
         """Hessian of the Lagrangian lam_f·f + lam_gᵀg w.r.t. w from the (compiled) stage blocks,
@@ -2235,24 +2289,35 @@ class _StageKKT:
         return np.concatenate([entries, self.diag_sign * (1.0 - mask)])
 
     def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, Y: np.ndarray) -> np.ndarray:
-        """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), one
-        mapped call over the stages and columns."""
-        th, PL = self._split_P(P)
-        N, m = self.var_idx.shape[1], Y.shape[1]
+        """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), by one
+        Function per m (the stage adjoints mapped over the N·m stage-columns, then the terminal
+        stage's), evaluated on numpy buffers."""
+        m = Y.shape[1]
         if m not in self._adjoint_maps:
             with _BUILD_LOCK:
-                self._adjoint_maps.setdefault(m, _BufferedFunction(self.stage_adj.map(N * m)))
-        Y_w, Y_l = Y[:self.nw], Y[self.nw:]
-        (out,) = self._adjoint_maps[m](
-            np.tile(w[self.var_idx], (1, m)), np.tile(lam_g[self.con_idx], (1, m)),
-            np.repeat(th[:, None], N * m, axis=1),  # the map's buffer takes every column's copy
-            np.tile(PL[:, :N], (1, m)), np.tile(self.discount, (1, m)),
-            np.hstack([Y_w[self.var_idx, j] for j in range(m)]), np.hstack([Y_l[self.con_idx, j] for j in range(m)]))
-        grad = out.reshape(-1, m, N).sum(axis=2)
-        for j in range(m):
-            grad[:, j] += self._terminal_adj_values(w[self.varN_idx], lam_g[self.conN_idx], th, PL[:, N], self.discountN,
-                                                    Y_w[self.varN_idx, j], Y_l[self.conN_idx, j])[0].ravel()
-        return grad
+                if m not in self._adjoint_maps:
+                    self._adjoint_maps[m] = self._build_theta_adjoint(m)
+        return self._adjoint_maps[m](w, lam_g, P, Y)[0]
+
+    def _build_theta_adjoint(self, m: int) -> "_BufferedFunction":
+        nz, N, nw = self.nz, self.var_idx.shape[1], self.nw
+        w, lam_g, P, Y = ca.MX.sym("w", nw), ca.MX.sym("lam_g", self.n - nw), ca.MX.sym("P", self._n_P), \
+            ca.MX.sym("Y", self.n, m)
+        th, PL = self._split_P_symbolic(P)
+        var, con = self.var_idx.ravel(order="F").tolist(), self.con_idx.ravel(order="F").tolist()
+        n_con = self.con_idx.shape[0]
+        Z, LAM = ca.reshape(w[var], nz, N), ca.reshape(lam_g[con], n_con, N)
+        Y_w, Y_l = Y[:nw, :], Y[nw:, :]
+        columns = [k for _ in range(m) for k in range(N)]  # column j·N + k: stage k of direction j
+        DZ = ca.horzcat(*[ca.reshape(Y_w[var, j], nz, N) for j in range(m)])
+        DLAM = ca.horzcat(*[ca.reshape(Y_l[con, j], n_con, N) for j in range(m)])
+        adj = self.stage_adj.map(N * m)(Z[:, columns], LAM[:, columns], th, PL[:, columns],
+                                        ca.DM(self.discount)[:, columns], DZ, DLAM)
+        zN, lamN = w[self.varN_idx.tolist()], lam_g[self.conN_idx.tolist()]
+        grad = ca.horzcat(*[ca.sum2(adj[:, j * N:(j + 1) * N])
+                            + self.terminal_adj(zN, lamN, th, PL[:, N], self.discountN, Y_w[self.varN_idx.tolist(), j],
+                                                Y_l[self.conN_idx.tolist(), j]) for j in range(m)])
+        return _BufferedFunction(ca.Function(f"theta_adjoint_{m}", [w, lam_g, P, Y], [ca.densify(grad)]))
 
 
 # --------------------------------------------------------------------------------------
@@ -2442,16 +2507,20 @@ def _refined_solve(K: sp.csc_matrix, lu: Any, rhs: np.ndarray, regularized: bool
 
 
 class _BandedLU:
-    """LAPACK's LU with partial pivoting (dgbtrf) of a banded matrix in the order `order`:
-    solve(rhs) solves the original system, rhs (n,) or (n, m) (SuperLU's interface)."""
+    """LAPACK's LU with partial pivoting (dgbtrf) of the kept unknowns' block of a masked KKT
+    matrix, banded in the order `order`; the masked unknowns have ±1 on the diagonal and nothing
+    else (`sign`). solve(rhs) solves the whole system, rhs (n,) or (n, m) (SuperLU's interface)."""
 
-    def __init__(self, lu: np.ndarray, pivots: np.ndarray, kl: int, ku: int, order: np.ndarray) -> None:
+    def __init__(self, lu: np.ndarray, pivots: np.ndarray, kl: int, ku: int, order: np.ndarray,
+                 masked: np.ndarray, sign: np.ndarray) -> None:
         self.lu, self.pivots, self.kl, self.ku, self.order = lu, pivots, kl, ku, order
+        self.masked, self.sign = masked, sign
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, rhs[self.order], self.pivots)
-        y = np.empty_like(x)
+        y = np.empty(rhs.shape)
         y[self.order] = x
+        y[self.masked] = rhs[self.masked] * (self.sign if rhs.ndim == 1 else self.sign[:, None])
         return y
 
 

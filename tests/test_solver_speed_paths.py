@@ -130,6 +130,8 @@ def test_parallel_batch_and_backward_equal_sequential(backend):
             np.testing.assert_array_equal(a.w, b.w)
             np.testing.assert_array_equal(a.lam_g, b.lam_g)
     assert (mpc._processes is not None) == (backend == "processes")
+    if backend == "processes":  # the worker took part of each batch (dynamically scheduled)
+        assert 0 < mpc._processes[0].items_sent < 3 * len(S)
     outputs = []
     for workers in (1, 2):
         layer = mpc_core.MPCLayer(mpc, workers=workers, backend=backend)
@@ -164,8 +166,9 @@ def test_process_vjps_bring_back_their_active_sets(cold_linear_batch):
     seq = mpc.solve_batch(S)
     G_seq = np.array([mpc.policy_vjps(sol, v)[0] for sol, v in zip(seq, V)])
     par = mpc.solve_batch(S, workers=2, backend="processes")
+    sent = mpc._processes[0].items_sent
     G_par, Gs_par = mpc.policy_vjps_batch(par, V, workers=2, backend="processes")
-    assert mpc._processes is not None
+    assert mpc._processes[0].items_sent > sent  # some VJPs ran in the worker
     np.testing.assert_array_equal(G_par, G_seq)
     np.testing.assert_array_equal(Gs_par, np.array([mpc.policy_vjps(sol, v)[1] for sol, v in zip(seq, V)]))
     flags = [(a._kkt.polished, a._kkt.riccati_singular, a._kkt.degenerate) for a in seq]
@@ -202,6 +205,24 @@ def test_banded_lu_solves_the_kkt_system_as_superlu(task, cold_linear_batch):
         np.testing.assert_allclose(lu.solve(rhs), reference, rtol=1e-9, atol=1e-9 * np.abs(reference).max())
     if task != "chain_mass":
         assert any(sol._kkt.riccati_singular for sol in sols)
+
+
+def test_predicted_singular_stage_blocks_are_singular(cold_linear_batch):
+    """The a-priori test for a singular Riccati stage block (a kept state-only h row with its
+    slack at 0) only flags active sets on which the compiled recursion indeed fails, and it
+    flags all of linear_system's: the path is skipped without changing a gradient."""
+    mpc, S = cold_linear_batch
+    stages = mpc.transcription("V").stage_kkt(mpc.jit)
+    recursion = stages.compiled_sensitivity(1)
+    predicted = 0
+    for sol in mpc.solve_batch(S):
+        kkt = mpc.active_set(sol)
+        g_theta, g_s = recursion(kkt.w, kkt.lam_g, sol.P, kkt.mask[stages.maskable], np.ones((1, 1)))
+        failed = not (np.all(np.isfinite(g_theta)) and np.all(np.isfinite(g_s)))
+        flagged = stages.singular_stage_block(kkt.keep_rows, kkt.free)
+        assert flagged == failed
+        predicted += flagged
+    assert predicted >= len(S) // 4
 
 
 def test_dead_worker_process_hands_its_items_back(cold_linear_batch):
