@@ -856,7 +856,7 @@ class MPC:
         as the batch runs out (guided scheduling, PROCESS_MIN_CHUNK to PROCESS_MAX_CHUNK items), each holding
         up to two (one to work on, one waiting in its pipe), and this process takes the next item
         itself, serving the workers after each. So whoever runs faster does more: on this 2-core
-        VM one core ran these solves up to 2x as fast as the other.
+        VM one core ran these solves up to 2x as fast as the other (pinned processes, ad hoc).
 
         The workers are forked from this process on first use and kept: each has a copy of this
         MPC as it was then (its solvers included), so every input a solve depends on travels
