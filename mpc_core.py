@@ -869,7 +869,7 @@ class MPC:
         """
         items = list(items)
         workers = max(1, min(int(workers), len(items) // PROCESS_MIN_ITEMS))
-        if workers > 1 and (self._processes_failed or not FORK_AVAILABLE):
+        if workers > 1 and not self._processes_usable():
             return self.parallel_map(lambda item: getattr(self, method)(*item), items, workers)
         if workers == 1 or os.getpid() != self._owner_pid:
             return [getattr(self, method)(*item) for item in items]
@@ -926,6 +926,10 @@ class MPC:
         if self._processes_failed:
             self.close()
         return results
+
+    def _processes_usable(self) -> bool:
+        """Whether batches can go to worker processes: the platform forks and no worker failed."""
+        return FORK_AVAILABLE and not self._processes_failed
 
     def _worker_processes(self, n: int) -> list["_WorkerProcess"]:
         """n worker processes forked from this process (see `_process_map`)."""
@@ -1207,14 +1211,15 @@ class MPC:
         `solve_batch` does; each solution then gets the active set its worker found (so
         `sol.degenerate` and `degenerate_gradients` count as if computed here). Threads do not
         pay here (the many small numpy and CasADi calls of a VJP contend for the GIL: 2 threads
-        were 1.5x slower than one), so backend "threads" computes them in this thread.
+        were 1.5x slower than one), so backend "threads" computes them in this thread, as does
+        "processes" once a worker process failed or where the platform cannot fork.
         """
         self._check_backend(backend)
         sols = list(sols)
         V = np.asarray(V, dtype=float)
         if V.shape != (len(sols), self.nu):
             raise ValueError(f"V has shape {V.shape}, expected ({len(sols)}, {self.nu})")
-        if backend == "threads":
+        if backend == "threads" or not self._processes_usable():
             workers = 1
         results = self._process_map("_policy_vjps_with_active_set", list(zip(sols, V)), workers)
         for sol, (_, _, kkt) in zip(sols, results):
@@ -1225,8 +1230,7 @@ class MPC:
                         self.degenerate_gradients += 1
                 kkt.counted = kkt.degenerate
                 sol._kkt = kkt
-        n_theta = self.n_theta
-        G_theta = np.array([r[0] for r in results]).reshape(len(sols), n_theta)
+        G_theta = np.array([r[0] for r in results]).reshape(len(sols), self.n_theta)
         G_s = np.array([r[1] for r in results]).reshape(len(sols), self.nx)
         return G_theta, G_s
 
@@ -2032,8 +2036,8 @@ class _StageKKT:
 
     def _band_structure(self, prob: _Transcription, N: int) -> None:
         """The stage order of the unknowns (stage k: x_k, [x_0 - s], u_k, [u_0 - a], σ_k, h_k rows,
-        gap_k rows; then x_N, σ_N, h_N rows), the half-widths (kl, ku) of K in that order, and
-        where each entry of `matrix` lands in LAPACK's band storage (2·kl + ku + 1, n)."""
+        gap_k rows; then x_N, σ_N, h_N rows), the half-widths (kl, ku) of the whole K in that order
+        (which decide `banded`), and the stage-order positions of K's entries (`_entry_values`)."""
         nw = self.nw
         order = [np.asarray(prob.idx_x[0]), nw + self.idx_s, np.asarray(prob.idx_u[0]), nw + self.idx_a]
         order += [np.asarray(prob.idx_sig[0]), nw + np.asarray(prob.idx_h[0]), nw + np.asarray(prob.idx_gap[0])]
@@ -2059,15 +2063,15 @@ class _StageKKT:
         banded LU of its kept unknowns in the stage order when the band is narrow and the matrix
         not singular (K is then not assembled: None), else SuperLU of K (`_factorize`). Solve
         with `_refined_solve`. The masked unknowns are left out of the banded LU (a fixed slack
-        or a dropped row only has its ±1 on the diagonal): on linear_system most of them are, and
-        the kept block's band is about half as wide."""
+        or a dropped row only has its ±1 on the diagonal): on 64 cold linear_system states (N = 40)
+        ~207 of the 524 unknowns were kept, at half-widths 5-6 instead of 14."""
         if self.banded:
             kept = mask[self.band_order] > 0.0
             position = np.cumsum(kept) - 1  # in the kept unknowns' stage order
             pair = kept[self._band_rows] & kept[self._band_cols]
             rows, cols = position[self._band_rows[pair]], position[self._band_cols[pair]]
             n_kept = int(kept.sum())
-            kl, ku = max(int(np.max(rows - cols, initial=0)), 0), max(int(np.max(cols - rows, initial=0)), 0)
+            kl, ku = int(np.max(rows - cols, initial=0)), int(np.max(cols - rows, initial=0))
             ab = np.bincount((kl + ku + rows - cols) * n_kept + cols, weights=self._entry_values(blocks, mask)[pair],
                              minlength=(2 * kl + ku + 1) * n_kept).reshape(2 * kl + ku + 1, n_kept)
             lu, pivots, info = lapack.dgbtrf(ab, kl, ku, overwrite_ab=1)

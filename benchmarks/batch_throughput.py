@@ -14,7 +14,7 @@ timed REPEATS times in one process, interleaved; the median is reported. Rows:
 and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
 virtual machine for every derivative) on one thread. Per row also: the fraction of the samples
 whose active set had to be polished (MPC.active_set) and the fraction whose adjoint solve took
-the sparse LU of the whole KKT matrix because a stage block of the Riccati recursion was
+the LU of the whole KKT matrix (full_lu) because a stage block of the Riccati recursion was
 singular. Targets (issue 11): ≥ 1000 samples/s on linear_system and ≥ 600 on chain_mass on this
 2-core machine.
 
@@ -44,7 +44,7 @@ from mpc_core import MPCLayer  # noqa: E402
 torch.set_num_threads(1)
 
 COLUMNS = ("task", "solver", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
-           "polished", "sparse_lu", "target")
+           "polished", "full_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
 DIRECT_MU0_1 = "sqp_hpipm_direct mu0=1"
 SOLVER_VARIANTS = {DIRECT_MU0_1: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0})}  # row label -> (solver, options)
@@ -72,7 +72,7 @@ def cold_states(task: str, batch: int) -> tuple[np.ndarray, dict]:
 
 def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, float, int, float, float]:
     """(forward s, backward s, failed solves, fraction of the samples whose active set was polished,
-    fraction whose adjoint took the sparse LU instead of the Riccati recursion) of one batch."""
+    fraction whose adjoint took the LU of the whole KKT matrix instead of the Riccati recursion) of one batch."""
     theta = torch.as_tensor(layer.mpc.theta).requires_grad_()
     obs = torch.as_tensor(S).requires_grad_()
     t0 = time.perf_counter()
@@ -82,8 +82,8 @@ def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, 
     t2 = time.perf_counter()
     kkts = [sol._kkt for sol in layer.last_solutions if sol._kkt is not None]
     polished = sum(kkt.polished for kkt in kkts) / len(S)
-    sparse_lu = sum(kkt.riccati_singular for kkt in kkts) / len(S)
-    return t1 - t0, t2 - t1, layer.n_failed, polished, sparse_lu
+    full_lu = sum(kkt.riccati_singular for kkt in kkts) / len(S)
+    return t1 - t0, t2 - t1, layer.n_failed, polished, full_lu
 
 
 def main(args: Args) -> list[dict]:
@@ -117,18 +117,18 @@ def main(args: Args) -> list[dict]:
             times[(task, solver, jit, workers, backend)].append(time_batch(layer, batches[task][0], v[task]))
     rows = []
     for (task, solver, jit, workers, backend), ts in times.items():
-        fwd, bwd, failed, polished, sparse_lu = (float(np.median([t[i] for t in ts])) for i in range(5))
+        fwd, bwd, failed, polished, full_lu = (float(np.median([t[i] for t in ts])) for i in range(5))
         rows.append({"task": task, "solver": solver, "jit": "default" if jit is None else jit, "workers": workers,
                      "backend": backend, "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "polished": polished,
-                     "sparse_lu": sparse_lu, "target": TARGETS[task]})
+                     "full_lu": full_lu, "target": TARGETS[task]})
     for mpc in layers.values():
         mpc.close()
     print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
-          f"{'failed':>6s} {'polished':>8s} {'sparse LU':>9s}   (per sample; batch {args.batch}, cold states)")
+          f"{'failed':>6s} {'polished':>8s} {'full LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
         print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
-              f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['sparse_lu']:9.0%}")
+              f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['full_lu']:9.0%}")
     for task, target in TARGETS.items():
         best = max(r["samples_per_s"] for r in rows if r["task"] == task)
         base = next(r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False)
