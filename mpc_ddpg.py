@@ -274,6 +274,10 @@ class TargetMPCActor(nn.Module):
     def last_success(self):
         return self.actor[0].last_success
 
+    @property
+    def last_solutions(self):
+        return self.actor[0].layer.last_solutions
+
     def polyak_update(self, actor: MPCActor, tau: float):
         self.theta.mul_(1.0 - tau).add_(tau * actor.theta().detach())
 
@@ -660,7 +664,7 @@ def main(args: Args, stop_after: int | None = None):
                         next_state_actions = target_actor(data_next_obs, warm_starts=rb.warm_starts("next_sol", rows))
                         valid_targets = target_actor.last_success
                         if is_mpc:  # the newest solutions start these rows' next solves
-                            rb.refresh_warm_starts("next_sol", rows, actor.layer.last_solutions)
+                            rb.refresh_warm_starts("next_sol", rows, target_actor.last_solutions)
                     qf1_next_target = qf1_target(data_next_obs, next_state_actions)
                     next_q_value = data_rewards.flatten() + (1 - data_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
                 t1 = time.perf_counter()

@@ -286,6 +286,10 @@ class TargetMPCActor(nn.Module):
     def last_success(self):
         return self.actor[0].last_success
 
+    @property
+    def last_solutions(self):
+        return self.actor[0].layer.last_solutions
+
     def polyak_update(self, actor: MPCActor, tau: float):
         self.theta.mul_(1.0 - tau).add_(tau * actor.theta().detach())
 
@@ -680,7 +684,7 @@ def main(args: Args, stop_after: int | None = None):
                         next_actions = target_actor(data_next_obs, warm_starts=rb.warm_starts("next_sol", rows))
                         valid_targets = target_actor.last_success
                         if is_mpc:  # the newest solutions start these rows' next solves
-                            rb.refresh_warm_starts("next_sol", rows, actor.layer.last_solutions)
+                            rb.refresh_warm_starts("next_sol", rows, target_actor.last_solutions)
                     next_state_actions = (next_actions + clipped_noise).clamp(
                         torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
                     )
