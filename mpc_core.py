@@ -67,7 +67,8 @@ Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the
 # Active sets and KKT solves of the policy sensitivities (see MPC.active_set).
 AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
 POLISH_TOL = 1e-9  # primal feasibility and multiplier-sign tolerance of a polished solution (problem units)
-POLISH_MAX_ITER = 8  # active-set corrections tried by the polishing step
+POLISH_MAX_ITER = 30  # active-set corrections tried by the polishing step (a correction at one stage can
+# make the next one's bound wrong: on 256 cold linear_system states, N = 40, three needed 9-12)
 REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver's solution fails
 ILL_CONDITIONED_GROWTH = 1e10  # ‖y‖ / ‖rhs‖ beyond this marks a KKT solve as ill-conditioned
 REGULARIZATION = 1e-9  # relative primal-dual regularization of a singular KKT matrix

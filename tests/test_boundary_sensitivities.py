@@ -137,3 +137,65 @@ def test_singular_kkt_matrix_is_counted_and_still_gives_the_fd_gradient():
     layer(obs).sum().backward()
     assert layer.n_degenerate == 1  # the first state is degenerate, the resting one is not
     assert mpc.degenerate_gradients == 2
+
+
+# cold linear_system states (the batch-throughput benchmark's, N = 40) whose polished active set
+# needed 9-12 primal-dual corrections: x_0 approaches its bound 0 along the tail of the horizon
+# with multipliers ~1e-7 at distances ~1e-8 from it
+LONG_POLISH_STATES = [[0.13654341430088612, -0.37480870579765746], [0.08280857589649471, -0.2945131686071898],
+                      [0.01210141567219269, -0.0339831731324014]]
+EXACT_FD_STEP = 1e-7  # one-sided differences of the exact QP solution: kinks lie within ~1e-6
+
+
+def exact_qp_policy(mpc: MPC):
+    """P -> u0 of the MPC's V-problem (a QP at fixed θ for linear_system) solved by qpOASES, an
+    active-set method: its solution is exact, where an interior-point solution at tolerance 1e-12
+    still smooths constraints whose multiplier and distance are both ~1e-8."""
+    prob = mpc._problems["V"]
+    w, P = prob.w, prob.P
+    qp_data = ca.Function("qp_data", [w, P], [ca.hessian(prob.f, w)[0], ca.gradient(prob.f, w), prob.g,
+                                              ca.jacobian(prob.g, w)])
+    H, _, _, J = qp_data(np.zeros(prob.nw), np.zeros(P.numel()))
+    solver = ca.conic("exact", "qpoases", {"h": H.sparsity(), "a": J.sparsity()},
+                      {"printLevel": "none", "terminationTolerance": 1e-14})
+
+    def u0(Pv: np.ndarray) -> np.ndarray:
+        H, grad, g0, J = qp_data(np.zeros(prob.nw), Pv)  # the QP in w around w = 0
+        g0 = np.asarray(g0).ravel()
+        res = solver(h=H, g=grad, a=J, lba=prob.lbg - g0, uba=prob.ubg - g0, lbx=prob.lbw, ubx=prob.ubw)
+        assert solver.stats()["success"]
+        return np.asarray(res["x"]).ravel()[prob.idx_u[0]]
+
+    return u0
+
+
+def one_sided_error(analytic: np.ndarray, fun, P0: np.ndarray, columns: np.ndarray) -> float:
+    """Largest distance of each analytic column from the nearer one-sided difference of fun
+    (left or right) w.r.t. P0[columns], relative to the derivative's scale."""
+    f0, errors, scale = fun(P0), [], max(float(np.abs(analytic).max()), 1e-6)
+    for j, col in enumerate(columns):
+        e = np.zeros_like(P0)
+        e[col] = EXACT_FD_STEP
+        right, left = (fun(P0 + e) - f0) / EXACT_FD_STEP, (f0 - fun(P0 - e)) / EXACT_FD_STEP
+        errors.append(min(np.abs(analytic[:, j] - right).max(), np.abs(analytic[:, j] - left).max()) / scale)
+    return max(errors)
+
+
+@pytest.mark.parametrize("s", LONG_POLISH_STATES)
+def test_long_polishing_cascades_end_in_the_exact_active_set(s):
+    """The loose interior-point solution of sqp_hpipm_direct (mu0 1, the benchmark's fastest) is
+    polished to a consistent active set, not given up as degenerate, and ∂π/∂θ and ∂π/∂s equal
+    one-sided differences of the exact QP solution (the derivative of the piece the active set
+    picks). Given up after 8 corrections, the rule's guess was off by 8e-6 to 4e-5."""
+    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    sol = mpc.solve(np.asarray(s))
+    assert sol.success
+    kkt = mpc.active_set(sol)
+    assert kkt.polished and not kkt.degenerate
+    jac, jac_s = mpc.policy_jacobian(sol), mpc.policy_state_jacobian(sol)
+    assert mpc.degenerate_gradients == 0 and np.abs(jac).max() > 1.0
+    exact = exact_qp_policy(mpc)
+    np.testing.assert_allclose(exact(sol.P), sol.u0, atol=1e-7)
+    theta_columns = mpc.nx + mpc.nu + np.arange(mpc.n_theta)  # P = [s, a, θ, ...]
+    assert one_sided_error(jac, exact, sol.P, theta_columns) <= 1e-6
+    assert one_sided_error(jac_s, exact, sol.P, np.arange(mpc.nx)) <= 1e-6
