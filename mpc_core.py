@@ -67,6 +67,7 @@ Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the
 # Active sets and KKT solves of the policy sensitivities (see MPC.active_set).
 AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
 POLISH_TOL = 1e-9  # primal feasibility and multiplier-sign tolerance of a polished solution (problem units)
+BLOCKS_CACHE_SIZE = 8  # KKT stage blocks kept per transcription when they depend on (θ, p) only
 POLISH_MAX_ITER = 30  # active-set corrections tried by the polishing step (a correction at one stage can
 # make the next one's bound wrong: on 256 cold linear_system states, N = 40, three needed 9-12)
 REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver's solution fails
@@ -1118,6 +1119,8 @@ class MPC:
                 out = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active,
                                              w=w_new, lam_g=lam_new)
                 out.polished = True
+                if stages.blocks_constant and np.array_equal(out.mask, guess.mask):  # K is that of this point
+                    out.matrix, out.full_lu, out.regularized = K, lu, regularized
                 return out
             lower, upper = (lower & ~leave_bound) | hit_lower, (upper & ~leave_bound) | hit_upper
             rows_lower = (rows_lower & ~drop_row) | add_lower
@@ -1954,6 +1957,12 @@ class _StageKKT:
         terminal_adj = _stage_function("terminal_adj", [zN, lamN, th, pp, c, dzN, dlamN], [ca.densify(adjN)], jit)
         self.stage_map = stage.map(N)
         self._stage_map_values, self._terminal_values = _BufferedFunction(self.stage_map), _BufferedFunction(terminal)
+        # A QP at fixed (θ, p) (dynamics and h affine in z, costs quadratic): the blocks depend on
+        # neither the point nor the multipliers, and `blocks` keeps the last few by (θ, p)
+        self.blocks_constant = not (ca.depends_on(ca.vertcat(_nonzeros(H), _nonzeros(J)), ca.vertcat(z, lam))
+                                    or ca.depends_on(ca.vertcat(_nonzeros(HN), _nonzeros(JN)), ca.vertcat(zN, lamN)))
+        self._blocks_cache: dict[bytes, tuple[np.ndarray, ...]] = {}
+        self._blocks_lock = threading.Lock()
         # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
         obj = c * (ocp.stage_cost + ocp.slack_penalty(sig))
         objN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True))
@@ -2273,7 +2282,21 @@ class _StageKKT:
         return P[self.theta_in_P.start:self.theta_in_P.stop], ca.vertcat(ca.repmat(p, 1, N + 1), p_stage)
 
     def blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J."""
+        """Nonzeros of the stage blocks at (w, lam_g): H (nnz, N), J (nnz, N), terminal H, J
+        (read-only: with `blocks_constant` the same arrays are returned for the same θ and p)."""
+        if not self.blocks_constant:
+            return self._point_blocks(w, lam_g, P)
+        key = P[self.theta_in_P.start:].tobytes()  # θ, p and p_stage: all but s and a
+        cached = self._blocks_cache.get(key)
+        if cached is None:
+            cached = self._point_blocks(w, lam_g, P)
+            with self._blocks_lock:
+                if len(self._blocks_cache) >= BLOCKS_CACHE_SIZE:
+                    del self._blocks_cache[next(iter(self._blocks_cache))]  # the oldest
+                self._blocks_cache[key] = cached
+        return cached
+
+    def _point_blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
         th, PL = self._split_P(P)
         N = self.var_idx.shape[1]
         th_stages = np.repeat(th[:, None], N, axis=1)  # the map's buffer takes every stage's copy

@@ -207,6 +207,48 @@ def test_banded_lu_solves_the_kkt_system_as_superlu(task, cold_linear_batch):
         assert any(sol._kkt.riccati_singular for sol in sols)
 
 
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_constant_kkt_blocks_are_detected_and_cached_by_theta(task):
+    """`blocks_constant` holds exactly for the tasks whose MPC is a QP at fixed θ (linear_system,
+    hvac); their cached blocks equal the blocks evaluated at another point, other multipliers and
+    another state, and a new θ gets its own."""
+    mpc, sol, _ = solved_with_action(task)
+    stages = mpc.transcription("V").stage_kkt(mpc.jit)
+    assert stages.blocks_constant == (task in ("linear_system", "hvac"))
+    rng = np.random.default_rng(6)
+    w, lam = sol.w + 0.1 * rng.standard_normal(sol.w.size), sol.lam_g + rng.standard_normal(sol.lam_g.size)
+    P = sol.P.copy()
+    P[:mpc.nx] += 0.05  # another state
+    at_point = stages._point_blocks(w, lam, P)
+    if not stages.blocks_constant:
+        assert any(not np.allclose(a, b) for a, b in zip(at_point, stages._point_blocks(sol.w, sol.lam_g, sol.P)))
+        return
+    for cached, fresh in zip(stages.blocks(sol.w, sol.lam_g, sol.P), at_point):
+        np.testing.assert_allclose(cached, fresh, rtol=1e-12, atol=1e-12)
+    theta_in_P = mpc.transcription("V").theta_in_P
+    P[theta_in_P] += 0.01 * rng.standard_normal(mpc.n_theta)
+    new_theta = stages.blocks(sol.w, sol.lam_g, P)
+    for cached, fresh in zip(new_theta, stages._point_blocks(sol.w, sol.lam_g, P)):
+        np.testing.assert_array_equal(cached, fresh)
+
+
+def test_polished_factorization_is_reused_with_the_same_gradient(cold_linear_batch):
+    """A polished active set of a QP keeps its last Newton step's factorization for the adjoint
+    solve; the gradient equals the one from a fresh factorization at the polished point."""
+    mpc, S = cold_linear_batch
+    V = np.random.default_rng(7).standard_normal((len(S), mpc.nu))
+    reused = 0
+    for sol, v in zip(mpc.solve_batch(S), V):
+        kkt = mpc.active_set(sol)
+        reused += kkt.polished and kkt.full_lu is not None
+        g_theta, g_s = mpc.policy_vjps(sol, v)
+        kkt.full_lu = kkt.matrix = None  # refactorize at the polished point
+        g_theta_fresh, g_s_fresh = mpc.policy_vjps(sol, v)
+        np.testing.assert_allclose(g_theta, g_theta_fresh, rtol=1e-10, atol=1e-12 * np.abs(g_theta_fresh).max())
+        np.testing.assert_allclose(g_s, g_s_fresh, rtol=1e-10, atol=1e-12 * np.abs(g_s_fresh).max())
+    assert reused >= 3
+
+
 def test_predicted_singular_stage_blocks_are_singular(cold_linear_batch):
     """The a-priori test for a singular Riccati stage block (a kept state-only h row with its
     slack at 0) only flags active sets on which the compiled recursion indeed fails, and it
