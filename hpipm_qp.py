@@ -161,10 +161,14 @@ class OcpQp:
     sol fields: u, x, pi, lam_lb, lam_ub (per stage [bu; bx] in HPIPM's order), lam_lg, lam_ug.
     masks: lbu_mask, ubu_mask, lbx_mask, ubx_mask, lg_mask, ug_mask (1 keep, 0 drop); set them
     with `set_masks` (they persist across solves).
+    Options: HPIPM's mode (its defaults), iter_max, tol (stationarity, equality and inequality
+    residuals), tol_comp (complementarity; default tol), mu0 and ric_alg (0 classical Riccati
+    recursion, 1 square-root); None keeps the mode's value.
     """
 
     def __init__(self, dims: OcpQpDims, mode: str = "speed", iter_max: int = 100, tol: float = 1e-8,
-                 mu0: float | None = None, library_dir: str | None = None, tol_comp: float | None = None) -> None:
+                 mu0: float | None = None, library_dir: str | None = None, tol_comp: float | None = None,
+                 ric_alg: int | None = None) -> None:
         lib = library(library_dir)
         self.lib, self.dims = lib, dims
         N = dims.N
@@ -202,6 +206,9 @@ class OcpQp:
         if mu0 is not None:
             value = ctypes.c_double(mu0)
             lib.d_ocp_qp_ipm_arg_set_mu0(ctypes.byref(value), P(self._arg))
+        if ric_alg is not None:
+            value = ctypes.c_int(int(ric_alg))
+            lib.d_ocp_qp_ipm_arg_set_ric_alg(ctypes.byref(value), P(self._arg))
         self._ws, mem = struct("d_ocp_qp_ipm_ws_strsize", lib.d_ocp_qp_ipm_ws_memsize(P(self._dim), P(self._arg)))
         lib.d_ocp_qp_ipm_ws_create(P(self._dim), P(self._arg), P(self._ws), P(mem))
 

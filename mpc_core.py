@@ -59,7 +59,8 @@ HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (a
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
 HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest IPM iterations on chain_mass;
 # linear_system's cold QPs and hvac take 2-3x fewer at 1: option "sqp_hpipm_direct.mu0")
-DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0")  # solver_options of sqp_hpipm_direct
+DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0",
+                  "sqp_hpipm_direct.ric_alg")  # solver_options of sqp_hpipm_direct
 HPIPM_TOL_COMP = 1e-10  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off)
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -355,7 +356,10 @@ class MPC:
             to call; "casadi": CasADi's; default: `hpipm_qp.default_library_dir()`) and
             "sqp_hpipm_direct.mu0" (HPIPM's initial barrier parameter, default HPIPM_MU0; it
             depends on the problem's scale: 1 takes 2-3x fewer HPIPM iterations on linear_system's
-            cold QPs and on hvac).
+            cold QPs and on hvac) and "sqp_hpipm_direct.ric_alg" (HPIPM's Riccati recursion:
+            1 square-root, the default; 0 classical: per IPM iteration 12% faster on
+            linear_system with the same iterates, 5% on chain_mass, but on hvac one u0 of eight
+            came out 1e-5 off against 3e-8).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
         jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
@@ -408,6 +412,10 @@ class MPC:
         if isinstance(mu0, bool) or not isinstance(mu0, (int, float)) or not np.isfinite(mu0) or mu0 <= 0:
             raise ValueError(f"sqp_hpipm_direct.mu0 must be a positive number, got {mu0!r}")
         self._direct_library_dir, self._direct_mu0 = library_dir, float(mu0)
+        ric_alg = self.solver_options.get("sqp_hpipm_direct.ric_alg")  # None: HPIPM's mode's (1)
+        if ric_alg is not None and (isinstance(ric_alg, bool) or ric_alg not in (0, 1)):
+            raise ValueError(f"sqp_hpipm_direct.ric_alg must be 0 or 1, got {ric_alg!r}")
+        self._direct_ric_alg = None if ric_alg is None else int(ric_alg)
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
 
         self._theta_shapes = {n: s.shape for n, s in ocp.theta.items()}
@@ -575,7 +583,8 @@ class MPC:
                     if library_dir is None:
                         library_dir = hpipm_qp.default_library_dir()
                     solvers[key] = _StructuredSQP(prob, prob.stage_kkt(self.jit), tol_nlp, self.max_iter,
-                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, self._direct_mu0, library_dir)
+                                                  min(HPIPM_TOL, tol_nlp), HPIPM_MODE, self._direct_mu0, library_dir,
+                                                  self._direct_ric_alg)
                     return solvers[key]
                 if key not in self._solver_specs:
                     self._solver_specs[key] = self._solver_spec(*key)
@@ -1647,7 +1656,8 @@ class _StructuredSQP:
     MIN_STEP = 1e-8  # smallest step fraction tried
 
     def __init__(self, prob: "_Transcription", stages: "_StageKKT", tol: float, max_iter: int, qp_tol: float,
-                 qp_mode: str, qp_mu0: float | None = None, library_dir: str | None = None) -> None:
+                 qp_mode: str, qp_mu0: float | None = None, library_dir: str | None = None,
+                 ric_alg: int | None = None) -> None:
         if prob.idx_sigN.size or prob.idx_hN.size:
             raise ValueError("solver 'sqp_hpipm_direct' does not support terminal constraints (h_terminal)")
         self.tol, self.max_iter = tol, max_iter
@@ -1670,7 +1680,7 @@ class _StructuredSQP:
         dims = hpipm_qp.OcpQpDims(nx=(nx,) * (N + 1), nu=tuple(len(u) for u in u_idx), idxbx=idxbx, idxbu=idxbu,
                          ng=tuple(len(r) for r in prob.idx_h) + (0,))
         self.qp = hpipm_qp.OcpQp(dims, mode=qp_mode, tol=qp_tol, mu0=qp_mu0, library_dir=library_dir,
-                                 tol_comp=min(qp_tol, HPIPM_TOL_COMP))
+                                 tol_comp=min(qp_tol, HPIPM_TOL_COMP), ric_alg=ric_alg)
         off = self.qp.offsets
         self.w_of_x = np.concatenate(x_idx)  # HPIPM's x buffer (all stages) -> w
         self.w_of_u = np.concatenate(u_idx)

@@ -5,10 +5,11 @@ random cotangent v, which gives vᵀ∂π/∂θ and vᵀ∂π/∂s per sample. S
 in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each configuration is
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
-    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct and
-                        sqp_hpipm_direct with HPIPM's mu0 = 1 (each also on threads), and the
-                        last on worker processes (solves and backward, MPCLayer backend
-                        "processes")
+    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct (each also
+                        on threads), sqp_hpipm_direct with HPIPM's mu0 = 1, and "sqp_hpipm_direct qp":
+                        mu0 = 1 with HPIPM's classical Riccati recursion (option ric_alg 0: right
+                        for this well-conditioned QP, not for hvac; see MPC), also on threads and
+                        on worker processes (solves and backward, MPCLayer backend "processes")
     chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads, + processes
 
 and, as the baseline in the same process, each task's sqp_hpipm with jit=False (CasADi's
@@ -46,8 +47,10 @@ torch.set_num_threads(1)
 COLUMNS = ("task", "solver", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
            "polished", "full_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
-DIRECT_MU0_1 = "sqp_hpipm_direct mu0=1"
-SOLVER_VARIANTS = {DIRECT_MU0_1: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0})}  # row label -> (solver, options)
+DIRECT_MU0_1, DIRECT_QP = "sqp_hpipm_direct mu0=1", "sqp_hpipm_direct qp"
+SOLVER_VARIANTS = {  # row label -> (solver, options)
+    DIRECT_MU0_1: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0}),
+    DIRECT_QP: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0, "sqp_hpipm_direct.ric_alg": 0})}
 
 
 @dataclasses.dataclass
@@ -92,8 +95,9 @@ def main(args: Args) -> list[dict]:
                ("linear_system", "sqp_hpipm", None, k, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, 1, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, k, "threads"),
-               ("linear_system", DIRECT_MU0_1, None, 1, "threads"), ("linear_system", DIRECT_MU0_1, None, k, "threads"),
-               ("linear_system", DIRECT_MU0_1, None, k, "processes"),
+               ("linear_system", DIRECT_MU0_1, None, 1, "threads"),
+               ("linear_system", DIRECT_QP, None, 1, "threads"), ("linear_system", DIRECT_QP, None, k, "threads"),
+               ("linear_system", DIRECT_QP, None, k, "processes"),
                ("linear_system", "sqp_hpipm", False, 1, "threads"),
                ("chain_mass", "sqp_hpipm", None, 1, "threads"), ("chain_mass", "sqp_hpipm", None, k, "threads"),
                ("chain_mass", "sqp_hpipm", None, k, "processes"),

@@ -190,6 +190,10 @@ def test_bad_direct_options_are_named():
         with pytest.raises(ValueError, match="sqp_hpipm_direct.mu0 must be a positive number"):
             envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
                           solver_options={"sqp_hpipm_direct.mu0": bad})
+    for bad in (2, -1, 0.5, True, "0"):
+        with pytest.raises(ValueError, match="sqp_hpipm_direct.ric_alg must be 0 or 1"):
+            envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
+                          solver_options={"sqp_hpipm_direct.ric_alg": bad})
     with pytest.raises(ValueError, match="libhpipm.so"):
         envs.make_mpc("chain_mass", n_mass=3, N=5, solver="sqp_hpipm_direct",
                       solver_options={"sqp_hpipm_direct.library_dir": "/nonexistent"})
@@ -214,3 +218,34 @@ def test_mu0_option_same_solutions_fewer_hpipm_iterations():
             iterations[name] += mpc._get_solver("V", "sqp_hpipm_direct", False).stats()["qp_iterations"]
             np.testing.assert_allclose(sol.u0, ipopt.solve(s).u0, atol=1e-6)
     assert iterations["small"] < 0.75 * iterations["default"]
+
+
+@pytest.mark.parametrize("task", ["linear_system", "hvac"])
+def test_classical_riccati_option_reaches_hpipm(task):
+    """sqp_hpipm_direct.ric_alg = 0 (classical Riccati recursion): on linear_system's cold QPs
+    (mu0 1) the same u0 as the default square-root recursion and as IPOPT at tol 1e-12, though not
+    bitwise (so the flag reaches HPIPM). Not the default: of hvac's eight solves here, one u0 came
+    out 1e-5 off with it, 3e-8 without."""
+    ipopt = envs.make_mpc(task, solver="ipopt", tol=1e-12)
+    states = list(states_of(task, ipopt, 4, seed=2))
+    options = {"sqp_hpipm_direct.mu0": 1.0} if task == "linear_system" else {}
+    default = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options=options)
+    classical = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options={
+        **options, "sqp_hpipm_direct.ric_alg": 0})
+    if task == "linear_system":
+        from envs import linear_system
+        S = np.random.default_rng(5).uniform(linear_system.S_LB, linear_system.S_UB, size=(12, 2))
+        states = [(s, None) for s in S]
+    u0, errors = {}, {}
+    for name, mpc in (("default", default), ("classical", classical)):
+        u0[name], errors[name] = [], []
+        for s, ps in states:
+            for action in (None,) if task == "linear_system" else (None, 0.5 * ipopt.solve(s, p_stage=ps).u0):
+                sol = mpc.solve(s, action=action, p_stage=ps)
+                assert sol.success
+                u0[name].append(sol.u0)
+                errors[name].append(float(np.abs(sol.u0 - ipopt.solve(s, action=action, p_stage=ps).u0).max()))
+    assert max(errors["default"]) < 1e-6
+    assert not np.array_equal(u0["default"], u0["classical"])
+    if task == "linear_system":  # (on hvac the classical recursion left one u0 1e-5 off)
+        assert max(errors["classical"]) < 1e-6
