@@ -2057,7 +2057,7 @@ class _StageKKT:
     def _band_structure(self, prob: _Transcription, N: int) -> None:
         """The stage order of the unknowns (stage k: x_k, [x_0 - s], u_k, [u_0 - a], σ_k, h_k rows,
         gap_k rows; then x_N, σ_N, h_N rows), the half-widths (kl, ku) of the whole K in that order
-        (which decide `banded`), and the stage-order positions of K's entries (`_entry_values`)."""
+        (which decide `banded`), and the stage-order positions of K's entries (not of its diagonal's mask terms)."""
         nw = self.nw
         order = [np.asarray(prob.idx_x[0]), nw + self.idx_s, np.asarray(prob.idx_u[0]), nw + self.idx_a]
         order += [np.asarray(prob.idx_sig[0]), nw + np.asarray(prob.idx_h[0]), nw + np.asarray(prob.idx_gap[0])]
@@ -2075,7 +2075,9 @@ class _StageKKT:
         cols = position[np.concatenate([self.entry_cols, diag])]
         kl, ku = int(np.max(rows - cols)), int(np.max(cols - rows))
         self.band_order, self.band_half_widths = order, (kl, ku)
-        self._band_rows, self._band_cols = rows, cols  # of each entry of _entry_values, in the stage order
+        # K's entries (not the diagonal's mask terms, which are 0 between kept unknowns) in the stage order
+        n_entries = self.entry_rows.size
+        self._band_rows, self._band_cols = rows[:n_entries], cols[:n_entries]
         self.banded = max(kl, ku) <= BAND_MAX_HALF_WIDTH
 
     def factorization(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> tuple[sp.csc_matrix | None, Any, bool]:
@@ -2088,11 +2090,13 @@ class _StageKKT:
         if self.banded:
             kept = mask[self.band_order] > 0.0
             position = np.cumsum(kept) - 1  # in the kept unknowns' stage order
-            pair = kept[self._band_rows] & kept[self._band_cols]
+            n_kept = int(position[-1]) + 1
+            pair = np.flatnonzero(kept[self._band_rows] & kept[self._band_cols])
             rows, cols = position[self._band_rows[pair]], position[self._band_cols[pair]]
-            n_kept = int(kept.sum())
-            kl, ku = int(np.max(rows - cols, initial=0)), int(np.max(cols - rows, initial=0))
-            ab = np.bincount((kl + ku + rows - cols) * n_kept + cols, weights=self._entry_values(blocks, mask)[pair],
+            offset = rows - cols
+            kl, ku = max(int(offset.max(initial=0)), 0), max(-int(offset.min(initial=0)), 0)
+            values = self._block_values(blocks)[self.entry_src[pair]]  # masks are 1 between kept unknowns
+            ab = np.bincount((kl + ku + offset) * n_kept + cols, weights=values,
                              minlength=(2 * kl + ku + 1) * n_kept).reshape(2 * kl + ku + 1, n_kept)
             lu, pivots, info = lapack.dgbtrf(ab, kl, ku, overwrite_ab=1)
             if info == 0:
@@ -2319,10 +2323,15 @@ class _StageKKT:
         data = np.bincount(self.slot, weights=self._entry_values(blocks, mask), minlength=self.indices.size)
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
+    @staticmethod
+    def _block_values(blocks: tuple[np.ndarray, ...]) -> np.ndarray:
+        """The blocks' nonzeros, stage by stage, then a 1 (the constant unit entries): indexed by entry_src."""
+        Hv, Jv, HNv, JNv = blocks
+        return np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
+
     def _entry_values(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> np.ndarray:
         """The values of K's entries (entry_rows, entry_cols), then of its diagonal's mask terms."""
-        Hv, Jv, HNv, JNv = blocks
-        values = np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
+        values = self._block_values(blocks)
         entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
         return np.concatenate([entries, self.diag_sign * (1.0 - mask)])
 
