@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 from envs import linear_system  # noqa: E402
+import hpipm_qp  # noqa: E402
 from mpc_core import MPCLayer  # noqa: E402
 
 torch.set_num_threads(1)
@@ -133,6 +134,8 @@ def main(args: Args) -> list[dict]:
     for r in rows:
         print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['full_lu']:9.0%}")
+    library = hpipm_qp.default_library_dir() or "CasADi's build"
+    print(f"HPIPM of sqp_hpipm_direct: {library} (python hpipm_qp.py --fetch gets the AVX2 build)")
     for task, target in TARGETS.items():
         best = max(r["samples_per_s"] for r in rows if r["task"] == task)
         base = next(r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False)
