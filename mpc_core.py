@@ -1972,7 +1972,6 @@ class _StageKKT:
         self.blocks_constant = not (ca.depends_on(ca.vertcat(_nonzeros(H), _nonzeros(J)), ca.vertcat(z, lam))
                                     or ca.depends_on(ca.vertcat(_nonzeros(HN), _nonzeros(JN)), ca.vertcat(zN, lamN)))
         self._blocks_cache: dict[bytes, tuple[np.ndarray, ...]] = {}
-        self._blocks_lock = threading.Lock()
         # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
         obj = c * (ocp.stage_cost + ocp.slack_penalty(sig))
         objN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True))
@@ -2301,13 +2300,13 @@ class _StageKKT:
         if not self.blocks_constant:
             return self._point_blocks(w, lam_g, P)
         key = P[self.theta_in_P.start:].tobytes()  # θ, p and p_stage: all but s and a
-        cached = self._blocks_cache.get(key)
+        cache = self._blocks_cache
+        cached = cache.get(key)
         if cached is None:
             cached = self._point_blocks(w, lam_g, P)
-            with self._blocks_lock:
-                if len(self._blocks_cache) >= BLOCKS_CACHE_SIZE:
-                    del self._blocks_cache[next(iter(self._blocks_cache))]  # the oldest
-                self._blocks_cache[key] = cached
+            # a new dict, not an update: threads may read the old one meanwhile (no lock, so that a
+            # worker process forked while another thread fills the cache cannot inherit it held)
+            self._blocks_cache = dict(list(cache.items())[1 - BLOCKS_CACHE_SIZE:] + [(key, cached)])
         return cached
 
     def _point_blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
