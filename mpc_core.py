@@ -2093,7 +2093,7 @@ class _StageKKT:
             pair = np.flatnonzero(kept[self._band_rows] & kept[self._band_cols])
             rows, cols = position[self._band_rows[pair]], position[self._band_cols[pair]]
             offset = rows - cols
-            kl, ku = max(int(offset.max(initial=0)), 0), max(-int(offset.min(initial=0)), 0)
+            kl, ku = int(offset.max(initial=0)), -int(offset.min(initial=0))
             values = self._block_values(blocks)[self.entry_src[pair]]  # masks are 1 between kept unknowns
             ab = np.bincount((kl + ku + offset) * n_kept + cols, weights=values,
                              minlength=(2 * kl + ku + 1) * n_kept).reshape(2 * kl + ku + 1, n_kept)
@@ -2319,7 +2319,9 @@ class _StageKKT:
 
     def matrix(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> sp.csc_matrix:
         """K from `blocks` with mask (n,) = 1 for kept unknowns [free w, kept rows], 0 for masked ones."""
-        data = np.bincount(self.slot, weights=self._entry_values(blocks, mask), minlength=self.indices.size)
+        entries = self._block_values(blocks)[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
+        data = np.bincount(self.slot, weights=np.concatenate([entries, self.diag_sign * (1.0 - mask)]),
+                           minlength=self.indices.size)
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
     @staticmethod
@@ -2327,12 +2329,6 @@ class _StageKKT:
         """The blocks' nonzeros, stage by stage, then a 1 (the constant unit entries): indexed by entry_src."""
         Hv, Jv, HNv, JNv = blocks
         return np.concatenate([Hv.ravel(order="F"), Jv.ravel(order="F"), HNv, JNv, [1.0]])
-
-    def _entry_values(self, blocks: tuple[np.ndarray, ...], mask: np.ndarray) -> np.ndarray:
-        """The values of K's entries (entry_rows, entry_cols), then of its diagonal's mask terms."""
-        values = self._block_values(blocks)
-        entries = values[self.entry_src] * mask[self.entry_rows] * mask[self.entry_cols]
-        return np.concatenate([entries, self.diag_sign * (1.0 - mask)])
 
     def theta_adjoint(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """Yᵀ ∂(KKT residual)/∂θ = Y_wᵀ ∂²L/∂w∂θ + Y_λᵀ ∂g/∂θ for Y (n, m): (n_theta, m), by one

@@ -227,15 +227,16 @@ def test_classical_riccati_option_reaches_hpipm(task):
     bitwise (so the flag reaches HPIPM). Not the default: of hvac's eight solves here, one u0 came
     out 1e-5 off with it, 3e-8 without."""
     ipopt = envs.make_mpc(task, solver="ipopt", tol=1e-12)
-    states = list(states_of(task, ipopt, 4, seed=2))
-    options = {"sqp_hpipm_direct.mu0": 1.0} if task == "linear_system" else {}
-    default = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options=options)
-    classical = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options={
-        **options, "sqp_hpipm_direct.ric_alg": 0})
     if task == "linear_system":
         from envs import linear_system
         S = np.random.default_rng(5).uniform(linear_system.S_LB, linear_system.S_UB, size=(12, 2))
         states = [(s, None) for s in S]
+    else:
+        states = list(states_of(task, ipopt, 4, seed=2))
+    options = {"sqp_hpipm_direct.mu0": 1.0} if task == "linear_system" else {}
+    default = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options=options)
+    classical = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options={
+        **options, "sqp_hpipm_direct.ric_alg": 0})
     u0, errors = {}, {}
     for name, mpc in (("default", default), ("classical", classical)):
         u0[name], errors[name] = [], []
