@@ -57,11 +57,13 @@ DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
 HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
-HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (fewest IPM iterations on chain_mass;
-# linear_system's cold QPs and hvac take 2-3x fewer at 1: option "sqp_hpipm_direct.mu0")
+HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (IPM iterations per QP at 1e2 and at 1:
+# linear_system's cold QPs 18.3 and 16.2, hvac 22 and 21, chain_mass about equal; option "sqp_hpipm_direct.mu0")
 DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0",
                   "sqp_hpipm_direct.ric_alg")  # solver_options of sqp_hpipm_direct
-HPIPM_TOL_COMP = 1e-10  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off)
+HPIPM_TOL_COMP = 1e-12  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off,
+# at 1e-10 one was 5e-6 off; at 1e-10, 1e-11, 1e-12 linear_system's cold QPs (mu0 1) took 15.4, 16.4, 17.0
+# iterations, their u0 came within 3e-8, 4e-9, 4e-10 of the exact QP's, and 61 %, 34 %, 18 % needed polishing)
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the same point (see MPC.solve)
@@ -69,6 +71,7 @@ Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the
 AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
 POLISH_TOL = 1e-9  # primal feasibility and multiplier-sign tolerance of a polished solution (problem units)
 BLOCKS_CACHE_SIZE = 8  # KKT stage blocks kept per transcription when they depend on (θ, p) only
+FACTORIZATION_CACHE_SIZE = 64  # KKT factorizations kept per transcription then, by (θ, p, active set)
 POLISH_MAX_ITER = 30  # active-set corrections tried by the polishing step (a correction at one stage can
 # make the next one's bound wrong: on 256 cold linear_system states, N = 40, three needed 9-12)
 REFINE_TOL = 1e-11  # IPOPT tolerance of the re-solve when polishing the solver's solution fails
@@ -417,6 +420,7 @@ class MPC:
             raise ValueError(f"sqp_hpipm_direct.ric_alg must be 0 or 1, got {ric_alg!r}")
         self._direct_ric_alg = None if ric_alg is None else int(ric_alg)
         self.N, self.nx, self.nu = ocp.N, ocp.nx, ocp.nu
+        self._u_rest = np.clip(0.0, ocp.u_lb, ocp.u_ub)  # the inputs of a cold start (nu,)
 
         self._theta_shapes = {n: s.shape for n, s in ocp.theta.items()}
         self._p_shapes = {n: s.shape for n, s in ocp.p.items()}
@@ -711,9 +715,8 @@ class MPC:
         prob = self._problems[kind]
         if warm_start is None:
             w0 = np.zeros(prob.nw)
-            s = P[:self.nx]
-            w0[prob.idx_x.reshape(-1)] = np.tile(s, self.N + 1)  # hold the initial state
-            w0[prob.idx_u.reshape(-1)] = np.tile(np.clip(0.0, self.ocp.u_lb, self.ocp.u_ub), self.N)
+            w0[prob.idx_x] = P[:self.nx]  # hold the initial state
+            w0[prob.idx_u] = self._u_rest
             if kind == "Q":
                 w0[prob.idx_u[0]] = P[self.nx:self.nx + self.nu]
             return {"x0": w0}
@@ -1105,7 +1108,7 @@ class MPC:
             residual = np.concatenate([
                 prob.stationarity_values(w, lam_g, sol.P)[0].ravel() * guess.free,
                 np.where(guess.keep_rows, g_val - target, 0.0)])
-            K, lu, regularized = stages.factorization(stages.blocks(w, lam_g, sol.P), guess.mask)
+            K, lu, regularized = stages.point_factorization(w, lam_g, sol.P, guess.mask)
             step, _ = _refined_solve(K, lu, -residual, regularized)
             w_new, lam_new = w + step[:prob.nw], lam_g + step[prob.nw:]
             g_new = prob.constraint_values(w_new, sol.P)[0].ravel()
@@ -1128,8 +1131,6 @@ class MPC:
                 out = self._active_set_point(prob, sol, lower, upper, rows_lower, rows_upper, fixed_active,
                                              w=w_new, lam_g=lam_new)
                 out.polished = True
-                if stages.blocks_constant and np.array_equal(out.mask, guess.mask):  # K is that of this point
-                    out.matrix, out.full_lu, out.regularized = K, lu, regularized
                 return out
             lower, upper = (lower & ~leave_bound) | hit_lower, (upper & ~leave_bound) | hit_upper
             rows_lower = (rows_lower & ~drop_row) | add_lower
@@ -1142,8 +1143,7 @@ class MPC:
         kkt = self.active_set(sol)
         if kkt.full_lu is None:
             stages = self._problems[sol.kind].stage_kkt(self.jit)
-            kkt.matrix, kkt.full_lu, kkt.regularized = stages.factorization(stages.blocks(kkt.w, kkt.lam_g, sol.P),
-                                                                            kkt.mask)
+            kkt.matrix, kkt.full_lu, kkt.regularized = stages.point_factorization(kkt.w, kkt.lam_g, sol.P, kkt.mask)
         return kkt
 
     def _policy_sensitivity(self, sol: Solution, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1630,8 +1630,9 @@ class _StructuredSQP:
 
     Against CasADi's sqpmethod + 'hpipm' plugin (solver "sqp_hpipm"): that interface puts a box
     on every variable (±1e8 for an infinite bound) and builds HPIPM's workspace on every call.
-    Here the QP has boxes only where the NLP has finite bounds (x_0 = s and u_0 = a become
-    boxes), every workspace is allocated once, the QP data are scattered from the compiled
+    Here the QP has boxes only where the NLP has finite bounds (u_0 = a becomes a box; x_0 = s
+    is no HPIPM variable at all, its known step moves into stage 0's data), every workspace is
+    allocated once, the QP data are scattered from the compiled
     stage-wise Jacobian and Hessian (`_StageKKT.jac_fg_function`, `hessian_function`) by
     precomputed index maps, and the HPIPM build can be chosen (hpipm_qp: CasADi's generic one
     or an AVX2 one, 2.4-3.2x faster per iteration). The loop runs in Python and holds the GIL
@@ -1639,8 +1640,8 @@ class _StructuredSQP:
     solves against acados"). No Hessian regularization: an indefinite Hessian makes HPIPM fail
     and the MPC falls back to IPOPT.
 
-    Stage k of the QP: HPIPM state x_k, HPIPM input [u_k; σ_k]; the steps d = w⁺ - w are the
-    unknowns. Iteration (as CasADi's sqpmethod): stop when the primal infeasibility and the
+    Stage k of the QP: HPIPM state x_k (none at k = 0), HPIPM input [u_k; σ_k]; the steps
+    d = w⁺ - w are the unknowns. Iteration (as CasADi's sqpmethod): stop when the primal infeasibility and the
     Lagrangian gradient (with the bound multipliers) are ≤ tol; else solve the QP at (w, λ),
     take a step α·d with an ℓ1-merit Armijo backtracking line search, λ ← λ + α(λ_QP − λ).
 
@@ -1666,18 +1667,22 @@ class _StructuredSQP:
         self.hess = _FunctionBuffer(stages.hessian_function(upper=False))
         self.hess.inputs[2][:] = 1.0  # lam_f
         N, nx = prob.idx_x.shape[0] - 1, prob.idx_x.shape[1]
-        x_idx = [prob.idx_x[k] for k in range(N + 1)]
+        # x_0 (= s) is not an HPIPM variable (nx_0 = 0): its step δ = s - x_0 is known, so it moves
+        # into b_0, r_0 and the bounds of stage 0's rows, and the multiplier of x_0 = s comes from
+        # the QP's stationarity in x_0. As a box with equal bounds it cost HPIPM more iterations:
+        # on linear_system's cold QPs 35.5 instead of 18.3 per QP (mu0 1: 17.0 instead of 16.2),
+        # on hvac's closed-loop states 59 instead of 22 (100, HPIPM's limit, on 3 of 6).
+        x0 = np.asarray(prob.idx_x[0], int)
+        x_idx = [np.zeros(0, int)] + [prob.idx_x[k] for k in range(1, N + 1)]
         u_idx = [np.concatenate([prob.idx_u[k], prob.idx_sig[k]]).astype(int) for k in range(N)] + [np.zeros(0, int)]
-        # boxes: x_0 (= s), u_0 (= a) in the Q-problem, and every finite variable bound
-        fixed_x0 = np.zeros(prob.nw, bool)
-        fixed_x0[prob.idx_x[0]] = True
+        # boxes: u_0 (= a) in the Q-problem, and every finite variable bound (but x_0's)
         fixed_u0 = np.zeros(prob.nw, bool)
         fixed_u0[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = True
         finite = np.isfinite(prob.lbw) | np.isfinite(prob.ubw)
-        boxed = finite | fixed_x0 | fixed_u0
+        boxed = finite | fixed_u0
         idxbx = tuple(tuple(np.flatnonzero(boxed[x_idx[k]]).tolist()) for k in range(N + 1))
         idxbu = tuple(tuple(np.flatnonzero(boxed[u_idx[k]]).tolist()) for k in range(N + 1))
-        dims = hpipm_qp.OcpQpDims(nx=(nx,) * (N + 1), nu=tuple(len(u) for u in u_idx), idxbx=idxbx, idxbu=idxbu,
+        dims = hpipm_qp.OcpQpDims(nx=(0,) + (nx,) * N, nu=tuple(len(u) for u in u_idx), idxbx=idxbx, idxbu=idxbu,
                          ng=tuple(len(r) for r in prob.idx_h) + (0,))
         self.qp = hpipm_qp.OcpQp(dims, mode=qp_mode, tol=qp_tol, mu0=qp_mu0, library_dir=library_dir,
                                  tol_comp=min(qp_tol, HPIPM_TOL_COMP), ric_alg=ric_alg)
@@ -1689,9 +1694,8 @@ class _StructuredSQP:
                                         for k in range(N + 1)]).astype(int)
         self.box_is_u = np.concatenate([np.r_[np.ones(len(idxbu[k]), bool), np.zeros(len(idxbx[k]), bool)]
                                         for k in range(N + 1)])
-        # the constraint row that fixes a boxed variable (x_0 - s, u_0 - a), else -1
+        # the constraint row that fixes a boxed variable (u_0 - a), else -1
         row_of_fixed = np.full(prob.nw, -1)
-        row_of_fixed[prob.idx_x[0]] = prob.idx_s
         row_of_fixed[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = prob.idx_a
         self.box_row = row_of_fixed[self.w_of_box]
         self.box_var = self.box_row < 0
@@ -1701,7 +1705,7 @@ class _StructuredSQP:
         # stage and position of each variable in HPIPM's blocks
         stage_of, in_x, pos = np.full(prob.nw, -1), np.zeros(prob.nw, bool), np.zeros(prob.nw, int)
         for k in range(N + 1):
-            stage_of[x_idx[k]], in_x[x_idx[k]], pos[x_idx[k]] = k, True, np.arange(nx)
+            stage_of[prob.idx_x[k]], in_x[prob.idx_x[k]], pos[prob.idx_x[k]] = k, True, np.arange(nx)
             stage_of[u_idx[k]], pos[u_idx[k]] = k, np.arange(len(u_idx[k]))
         nu = np.array(dims.nu)
         row_stage, row_pos, row_kind = np.full(prob.ng, -1), np.zeros(prob.ng, int), np.zeros(prob.ng, int)
@@ -1719,8 +1723,10 @@ class _StructuredSQP:
         def add(field: str, dest: np.ndarray, src: np.ndarray, sign: float, source: str) -> None:
             self._scatter.append((field, dest.astype(int), src.astype(int), sign, source))
 
+        is_x0 = np.zeros(prob.nw, bool)
+        is_x0[x0] = True
         gap = (row_kind[ji] == 1) & (k_col == k_row)  # entries of x_{k+1} (identity) are left out
-        sel = np.flatnonzero(gap & in_x[jj])
+        sel = np.flatnonzero(gap & in_x[jj] & ~is_x0[jj])
         add("A", off["A"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
         sel = np.flatnonzero(gap & ~in_x[jj])
         add("B", off["B"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
@@ -1730,7 +1736,7 @@ class _StructuredSQP:
         general = row_kind[ji] == 2
         if np.any(general & (k_col != k_row)):
             raise AssertionError("a general constraint couples two stages")
-        sel = np.flatnonzero(general & in_x[jj])
+        sel = np.flatnonzero(general & in_x[jj] & ~is_x0[jj])
         add("C", off["C"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
         sel = np.flatnonzero(general & ~in_x[jj])
         add("D", off["D"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
@@ -1740,15 +1746,28 @@ class _StructuredSQP:
         if np.any(stage_of[hi] != stage_of[hj]):
             raise AssertionError("the Hessian of the Lagrangian couples two stages")
         k = stage_of[hi]
-        sel = np.flatnonzero(in_x[hi] & in_x[hj])
+        sel = np.flatnonzero(in_x[hi] & in_x[hj] & ~is_x0[hi] & ~is_x0[hj])
         add("Q", off["Q"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nx, sel, 1.0, "hess")
         sel = np.flatnonzero(~in_x[hi] & ~in_x[hj])
         add("R", off["R"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
-        sel = np.flatnonzero(~in_x[hi] & in_x[hj])  # S_k: rows u, columns x (the mirror entries are implied)
+        sel = np.flatnonzero(~in_x[hi] & in_x[hj] & ~is_x0[hj])  # S_k: rows u, columns x (the mirror entries are implied)
         add("S", off["S"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
-        colind, rowind = (np.asarray(a, np.int32) for a in jac_sp.get_ccs())
-        # Jᵀ as CSR: the same three arrays as J in CasADi's column-major storage (shares the output buffer)
-        self._jac_t = sp.csr_matrix((self.jac_fg.outputs[3], rowind, colind), shape=(prob.nw, prob.ng))
+        # x_0's step δ in stage 0 (b_0 -= J_x0 δ, bounds of stage 0's rows -= J_x0 δ, r_0 += H_u0,x0 δ),
+        # as (source nonzero, position of x_0's entry, destination) triplets
+        self._x0, self._x0_rows = x0, np.asarray(prob.idx_s, int)  # x_0 in w; the rows x_0 - s
+        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] == 1))
+        self._x0_b = (sel, pos[jj[sel]], row_pos[ji[sel]])
+        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] == 2))
+        self._x0_g = (sel, pos[jj[sel]], row_pos[ji[sel]])
+        sel = np.flatnonzero(is_x0[hj] & ~in_x[hi])
+        self._x0_r = (sel, pos[hj[sel]], pos[hi[sel]])
+        self._nx1, self._nu0, self._ng0 = nx if N else 0, int(nu[0]), int(ng_k[0])
+        # the multiplier of x_0 = s: -(H d + ∇f + Jᵀλ)_x0 over the other rows (their J has no entry in x_0 = s's columns)
+        sel = np.flatnonzero(is_x0[hi])
+        self._x0_hd = (sel, pos[hi[sel]], hj[sel])
+        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] != 0))
+        self._x0_jl = (sel, pos[jj[sel]], ji[sel])
+        self._jac_ij = ji, jj  # Jᵀλ = bincount(jj, J·λ[ji]) (J's nonzeros in CasADi's order)
         # masks of the infinite sides of the boxes and general rows
         qp_masks = {}
         lbw_box, ubw_box = prob.lbw[self.w_of_box], prob.ubw[self.w_of_box]
@@ -1761,6 +1780,10 @@ class _StructuredSQP:
         qp_masks["ug_mask"] = np.isfinite(prob.ubg[self.g_of_lg]).astype(float)
         self.qp.set_masks(**qp_masks)
         self.n_box_u = int(is_u.sum())
+        # a QP at fixed (θ, p) (`_StageKKT.blocks_constant`): the Hessian and Jacobian blocks in
+        # `self.qp.data` stay valid while θ, p and p_stage (P from theta_in_P on) do not change
+        self._blocks_constant, self._blocks_key_start = stages.blocks_constant, prob.theta_in_P.start
+        self._blocks_key: bytes | None = None  # the key of the blocks now in self.qp.data
         self._stats: dict = {}
 
     def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
@@ -1801,23 +1824,28 @@ class _StructuredSQP:
             status = "Non_finite_at_initial_point"
         else:
             viol = infeasibility(w)
+        blocks_key = p[self._blocks_key_start:].tobytes() if self._blocks_constant else None
+        hess = hs.outputs[0]
+        ji, jj = self._jac_ij
         while status == "unknown":
-            du = np.max(np.abs(grad + self._jac_t @ lam_g + lam_x), initial=0.0)
-            if np.max(viol, initial=0.0) <= self.tol and du <= self.tol:
+            if (np.max(viol, initial=0.0) <= self.tol
+                    and np.max(np.abs(grad + np.bincount(jj, jac * lam_g[ji], self.nw) + lam_x), initial=0.0) <= self.tol):
                 status, success = "Solve_Succeeded", True
                 break
             if iterations == self.max_iter:
                 status = "Maximum_Iterations_Exceeded"
                 break
             t = time.perf_counter()
-            hs.inputs[0][:] = w
-            hs.inputs[3][:] = lam_g
-            hs()
-            t_hess += time.perf_counter() - t
-            t = time.perf_counter()
-            values = {"jac": jac, "hess": hs.outputs[0]}
-            for field, dest, src, sign, source in self._scatter:
-                data[field][dest] = sign * values[source][src]
+            if blocks_key is None or blocks_key != self._blocks_key:
+                hs.inputs[0][:] = w
+                hs.inputs[3][:] = lam_g
+                hs()
+                t_hess += time.perf_counter() - t
+                t = time.perf_counter()
+                values = {"jac": jac, "hess": hess}
+                for field, dest, src, sign, source in self._scatter:
+                    data[field][dest] = sign * values[source][src]
+                self._blocks_key = blocks_key
             n_b, n_x, n_u = self.g_of_b.size, self.w_of_x.size, self.w_of_u.size
             data["b"][:n_b] = -g[self.g_of_b]
             data["q"][:n_x] = grad[self.w_of_x]
@@ -1830,6 +1858,15 @@ class _StructuredSQP:
             g_rows = g[self.g_of_lg]
             data["lg"][:g_rows.size] = np.where(inf_lg, 0.0, lg_row - g_rows)
             data["ug"][:g_rows.size] = np.where(inf_ug, 0.0, ug_row - g_rows)
+            delta_x0 = -g[self._x0_rows]  # the step of x_0 (rows x_0 - s)
+            src, col, dest = self._x0_b
+            data["b"][:self._nx1] -= np.bincount(dest, jac[src] * delta_x0[col], self._nx1)
+            src, col, dest = self._x0_g
+            jx0 = np.bincount(dest, jac[src] * delta_x0[col], self._ng0)
+            data["lg"][:self._ng0] -= jx0
+            data["ug"][:self._ng0] -= jx0
+            src, col, dest = self._x0_r
+            data["r"][:self._nu0] += np.bincount(dest, hess[src] * delta_x0[col], self._nu0)
             t_call = time.perf_counter()
             qp_status, qp_iter = qp.solve()
             t_hpipm += time.perf_counter() - t_call
@@ -1837,6 +1874,7 @@ class _StructuredSQP:
             iterations += 1
             qp_iterations += qp_iter
             step = np.empty(self.nw)
+            step[self._x0] = delta_x0
             step[self.w_of_x] = sol["x"][:n_x]
             step[self.w_of_u] = sol["u"][:n_u]
             lam_box = sol["lam_ub"][:lb.size] - sol["lam_lb"][:lb.size]
@@ -1844,6 +1882,11 @@ class _StructuredSQP:
             lam_g_qp[self.g_of_b] = -sol["pi"][:n_b]
             lam_g_qp[self.g_of_lg] = sol["lam_ug"][:g_rows.size] - sol["lam_lg"][:g_rows.size]
             lam_g_qp[self.box_row[~self.box_var]] = lam_box[~self.box_var]
+            src, row, col = self._x0_hd
+            src_j, row_j, lam_row = self._x0_jl
+            n_x0 = self._x0.size
+            lam_g_qp[self._x0_rows] = -(grad[self._x0] + np.bincount(row, hess[src] * step[col], n_x0)
+                                        + np.bincount(row_j, jac[src_j] * lam_g_qp[lam_row], n_x0))
             lam_x_qp = np.zeros(self.nw)
             lam_x_qp[self.w_of_box[self.box_var]] = lam_box[self.box_var]
             if qp_status == 3 or not (np.isfinite(step).all() and np.isfinite(lam_box).all()):
@@ -1972,6 +2015,7 @@ class _StageKKT:
         self.blocks_constant = not (ca.depends_on(ca.vertcat(_nonzeros(H), _nonzeros(J)), ca.vertcat(z, lam))
                                     or ca.depends_on(ca.vertcat(_nonzeros(HN), _nonzeros(JN)), ca.vertcat(zN, lamN)))
         self._blocks_cache: dict[bytes, tuple[np.ndarray, ...]] = {}
+        self._factorization_cache: dict[bytes, tuple] = {}
         # objective term, its gradient, constraint values and Jacobian of a stage (for jac_fg_function)
         obj = c * (ocp.stage_cost + ocp.slack_penalty(sig))
         objN = c * (ocp.terminal_cost + ocp.slack_penalty(sigN, terminal=True))
@@ -2104,6 +2148,23 @@ class _StageKKT:
         K = self.matrix(blocks, mask)
         lu, regularized = _factorize(K, self.nw)
         return K, lu, regularized
+
+    def point_factorization(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray,
+                            mask: np.ndarray) -> tuple[sp.csc_matrix | None, Any, bool]:
+        """`factorization` of the blocks at (w, lam_g, P) (read-only: it may be shared). With
+        `blocks_constant` K depends on θ, p and the active set only: the last
+        FACTORIZATION_CACHE_SIZE are kept by those (256 cold linear_system states had 89 active sets)."""
+        blocks = self.blocks(w, lam_g, P)
+        if not self.blocks_constant:
+            return self.factorization(blocks, mask)
+        key = P[self.theta_in_P.start:].tobytes() + mask.tobytes()
+        cache = self._factorization_cache
+        cached = cache.get(key)
+        if cached is None:
+            cached = self.factorization(blocks, mask)
+            # a new dict, not an update (as in `blocks`)
+            self._factorization_cache = dict(list(cache.items())[1 - FACTORIZATION_CACHE_SIZE:] + [(key, cached)])
+        return cached
 
     def singular_stage_block(self, keep_rows: np.ndarray, free: np.ndarray) -> bool:
         """Whether the Riccati recursion meets a singular stage block at this active set: a kept

@@ -232,21 +232,31 @@ def test_constant_kkt_blocks_are_detected_and_cached_by_theta(task):
         np.testing.assert_array_equal(cached, fresh)
 
 
-def test_polished_factorization_is_reused_with_the_same_gradient(cold_linear_batch):
-    """A polished active set of a QP keeps its last Newton step's factorization for the adjoint
-    solve; the gradient equals the one from a fresh factorization at the polished point."""
+def test_factorizations_are_shared_by_theta_and_active_set_with_the_same_gradient(cold_linear_batch):
+    """A QP's KKT factorization depends on θ and the active set only: samples of a batch with
+    the same active set (polished or not) share one, and each gradient equals the one from a
+    factorization of its own point; another θ gets its own factorization."""
     mpc, S = cold_linear_batch
+    stages = mpc.transcription("V").stage_kkt(mpc.jit)
     V = np.random.default_rng(7).standard_normal((len(S), mpc.nu))
-    reused = 0
-    for sol, v in zip(mpc.solve_batch(S), V):
-        kkt = mpc.active_set(sol)
-        reused += kkt.polished and kkt.full_lu is not None
-        g_theta, g_s = mpc.policy_vjps(sol, v)
-        kkt.full_lu = kkt.matrix = None  # refactorize at the polished point
-        g_theta_fresh, g_s_fresh = mpc.policy_vjps(sol, v)
-        np.testing.assert_allclose(g_theta, g_theta_fresh, rtol=1e-10, atol=1e-12 * np.abs(g_theta_fresh).max())
-        np.testing.assert_allclose(g_s, g_s_fresh, rtol=1e-10, atol=1e-12 * np.abs(g_s_fresh).max())
-    assert reused >= 3
+    sols = mpc.solve_batch(S)
+    grads = [mpc.policy_vjps(sol, v) for sol, v in zip(sols, V)]
+    lus = [id(sol._kkt.full_lu) for sol in sols if sol._kkt.full_lu is not None]  # None: the Riccati recursion
+    assert len(lus) - len(set(lus)) >= 4  # shared
+    for sol, v, (g_theta, g_s) in zip(sols, V, grads):
+        kkt = sol._kkt
+        if kkt.full_lu is None:
+            continue
+        kkt.matrix, kkt.full_lu, kkt.regularized = stages.factorization(stages._point_blocks(kkt.w, kkt.lam_g, sol.P),
+                                                                        kkt.mask)
+        g_theta_own, g_s_own = mpc.policy_vjps(sol, v)
+        np.testing.assert_allclose(g_theta, g_theta_own, rtol=1e-10, atol=1e-12 * np.abs(g_theta_own).max())
+        np.testing.assert_allclose(g_s, g_s_own, rtol=1e-10, atol=1e-12 * np.abs(g_s_own).max())
+    kkt = next(sol._kkt for sol in sols if sol._kkt.full_lu is not None)
+    P = sols[0].P.copy()
+    P[mpc.transcription("V").theta_in_P] += 0.01
+    assert stages.point_factorization(kkt.w, kkt.lam_g, P, kkt.mask)[1] is not \
+        stages.point_factorization(kkt.w, kkt.lam_g, sols[0].P, kkt.mask)[1]
 
 
 def test_predicted_singular_stage_blocks_are_singular(cold_linear_batch):
