@@ -1828,8 +1828,7 @@ class _StructuredSQP:
         hess = hs.outputs[0]
         ji, jj = self._jac_ij
         while status == "unknown":
-            if (np.max(viol, initial=0.0) <= self.tol
-                    and np.max(np.abs(grad + np.bincount(jj, jac * lam_g[ji], self.nw) + lam_x), initial=0.0) <= self.tol):
+            if viol.max() <= self.tol and np.abs(grad + np.bincount(jj, jac * lam_g[ji], self.nw) + lam_x).max() <= self.tol:
                 status, success = "Solve_Succeeded", True
                 break
             if iterations == self.max_iter:
@@ -1893,7 +1892,7 @@ class _StructuredSQP:
                 status = f"QP_failed_{hpipm_qp.HPIPM_STATUS.get(qp_status, qp_status)}"
                 break
             # ℓ1-merit backtracking line search
-            sigma = max(sigma, 1.01 * max(np.max(np.abs(lam_g_qp), initial=0.0), np.max(np.abs(lam_x_qp), initial=0.0)))
+            sigma = max(sigma, 1.01 * max(np.abs(lam_g_qp).max(), np.abs(lam_x_qp).max()))  # ng, nw > 0
             phi0 = f_out[0] + sigma * viol.sum()
             slope = grad @ step - sigma * viol.sum()
             alpha = 1.0
