@@ -57,8 +57,9 @@ DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
 HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
-HPIPM_MU0 = 1e2  # HPIPM's initial barrier parameter in sqp_hpipm_direct (IPM iterations per QP at 1e2 and at 1:
-# linear_system's cold QPs 18.3 and 16.2, hvac 22 and 21, chain_mass about equal; option "sqp_hpipm_direct.mu0")
+HPIPM_MU0 = 1.0  # HPIPM's initial barrier parameter in sqp_hpipm_direct (option "sqp_hpipm_direct.mu0"); HPIPM
+# iterations per QP at 1 and 1e2: linear_system's cold V-solves 16.2 and 18.3, its cold Q-solves 16.9 and 18.9
+# (some QPs stop at HPIPM's limit of 100 at 1e2), closed-loop V-solves of hvac 15.2 and 16.2, chain_mass 3.3 and 3.9
 DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0",
                   "sqp_hpipm_direct.ric_alg")  # solver_options of sqp_hpipm_direct
 HPIPM_TOL_COMP = 1e-12  # HPIPM's complementarity tolerance in sqp_hpipm_direct (at 1e-8 an hvac u0 was 2e-4 off,
@@ -357,12 +358,11 @@ class MPC:
             options prefixed as CasADi wants, e.g. {"ipopt.linear_solver": "mumps"}); for
             "sqp_hpipm_direct" only "sqp_hpipm_direct.library_dir" (the folder of the libhpipm.so
             to call; "casadi": CasADi's; default: `hpipm_qp.default_library_dir()`) and
-            "sqp_hpipm_direct.mu0" (HPIPM's initial barrier parameter, default HPIPM_MU0; it
-            depends on the problem's scale: 1 takes 2-3x fewer HPIPM iterations on linear_system's
-            cold QPs and on hvac) and "sqp_hpipm_direct.ric_alg" (HPIPM's Riccati recursion:
+            "sqp_hpipm_direct.mu0" (HPIPM's initial barrier parameter, default HPIPM_MU0 = 1;
+            the best value depends on the problem's scale) and "sqp_hpipm_direct.ric_alg" (HPIPM's Riccati recursion:
             1 square-root, the default; 0 classical: per IPM iteration 12% faster on
-            linear_system with the same iterates, 5% on chain_mass, but on hvac one u0 of eight
-            came out 1e-5 off against 3e-8).
+            linear_system with the same iterates, 5% on chain_mass, 19% on hvac; as accurate on
+            48 closed-loop V- and Q-solves of each, but less robust in theory, so not the default).
         active_set_tol: a bound or inequality counts as active when its multiplier exceeds
             max(distance to the bound, active_set_tol).
         jit: compile the per-stage Functions (stage Hessians, Jacobians, θ-adjoints, Riccati
@@ -1667,19 +1667,19 @@ class _StructuredSQP:
         self.hess = _FunctionBuffer(stages.hessian_function(upper=False))
         self.hess.inputs[2][:] = 1.0  # lam_f
         N, nx = prob.idx_x.shape[0] - 1, prob.idx_x.shape[1]
-        # x_0 (= s) is not an HPIPM variable (nx_0 = 0): its step δ = s - x_0 is known, so it moves
-        # into b_0, r_0 and the bounds of stage 0's rows, and the multiplier of x_0 = s comes from
-        # the QP's stationarity in x_0. As a box with equal bounds it cost HPIPM more iterations:
-        # on linear_system's cold QPs 35.5 instead of 18.3 per QP (mu0 1: 17.0 instead of 16.2),
-        # on hvac's closed-loop states 59 instead of 22 (100, HPIPM's limit, on 3 of 6).
-        x0 = np.asarray(prob.idx_x[0], int)
+        # x_0 (= s) and, in the Q-problem, u_0 (= a) are not HPIPM variables (nx_0 = 0): their
+        # step δ = (s, a) - (x_0, u_0) is known, so it moves into b_0, r_0 and the bounds of stage
+        # 0's rows, and the multipliers of x_0 = s and u_0 = a come from the QP's stationarity in
+        # them. As boxes with equal bounds they cost HPIPM many more iterations: on linear_system's
+        # cold QPs 35.5 instead of 18.3 per V-solve (mu0 1: 17.0 instead of 16.2) and 100, HPIPM's
+        # limit, instead of 18 per Q-solve; on hvac's closed-loop V-solves 59 instead of 22.
+        fixed = np.concatenate([prob.idx_x[0], np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]]).astype(int)
+        is_fixed = np.zeros(prob.nw, bool)
+        is_fixed[fixed] = True
         x_idx = [np.zeros(0, int)] + [prob.idx_x[k] for k in range(1, N + 1)]
         u_idx = [np.concatenate([prob.idx_u[k], prob.idx_sig[k]]).astype(int) for k in range(N)] + [np.zeros(0, int)]
-        # boxes: u_0 (= a) in the Q-problem, and every finite variable bound (but x_0's)
-        fixed_u0 = np.zeros(prob.nw, bool)
-        fixed_u0[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = True
-        finite = np.isfinite(prob.lbw) | np.isfinite(prob.ubw)
-        boxed = finite | fixed_u0
+        u_idx[0] = u_idx[0][~is_fixed[u_idx[0]]]
+        boxed = np.isfinite(prob.lbw) | np.isfinite(prob.ubw)  # boxes: every finite variable bound
         idxbx = tuple(tuple(np.flatnonzero(boxed[x_idx[k]]).tolist()) for k in range(N + 1))
         idxbu = tuple(tuple(np.flatnonzero(boxed[u_idx[k]]).tolist()) for k in range(N + 1))
         dims = hpipm_qp.OcpQpDims(nx=(0,) + (nx,) * N, nu=tuple(len(u) for u in u_idx), idxbx=idxbx, idxbu=idxbu,
@@ -1694,11 +1694,6 @@ class _StructuredSQP:
                                         for k in range(N + 1)]).astype(int)
         self.box_is_u = np.concatenate([np.r_[np.ones(len(idxbu[k]), bool), np.zeros(len(idxbx[k]), bool)]
                                         for k in range(N + 1)])
-        # the constraint row that fixes a boxed variable (u_0 - a), else -1
-        row_of_fixed = np.full(prob.nw, -1)
-        row_of_fixed[np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]] = prob.idx_a
-        self.box_row = row_of_fixed[self.w_of_box]
-        self.box_var = self.box_row < 0
         self.g_of_lg = np.concatenate([prob.idx_h[k] for k in range(N)]).astype(int)
         self.g_of_b = np.concatenate([prob.idx_gap[k] for k in range(N)]).astype(int)
 
@@ -1707,6 +1702,8 @@ class _StructuredSQP:
         for k in range(N + 1):
             stage_of[prob.idx_x[k]], in_x[prob.idx_x[k]], pos[prob.idx_x[k]] = k, True, np.arange(nx)
             stage_of[u_idx[k]], pos[u_idx[k]] = k, np.arange(len(u_idx[k]))
+        stage_of[fixed] = 0
+        pos[fixed] = np.arange(fixed.size)  # the fixed variables: position in δ
         nu = np.array(dims.nu)
         row_stage, row_pos, row_kind = np.full(prob.ng, -1), np.zeros(prob.ng, int), np.zeros(prob.ng, int)
         for k in range(N):  # kind 1: dynamics gap (x_{k+1} - f_k), 2: general row; 0: fixing row
@@ -1723,10 +1720,9 @@ class _StructuredSQP:
         def add(field: str, dest: np.ndarray, src: np.ndarray, sign: float, source: str) -> None:
             self._scatter.append((field, dest.astype(int), src.astype(int), sign, source))
 
-        is_x0 = np.zeros(prob.nw, bool)
-        is_x0[x0] = True
-        gap = (row_kind[ji] == 1) & (k_col == k_row)  # entries of x_{k+1} (identity) are left out
-        sel = np.flatnonzero(gap & in_x[jj] & ~is_x0[jj])
+        free = ~is_fixed
+        gap = (row_kind[ji] == 1) & (k_col == k_row) & free[jj]  # entries of x_{k+1} (identity) are left out
+        sel = np.flatnonzero(gap & in_x[jj])
         add("A", off["A"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
         sel = np.flatnonzero(gap & ~in_x[jj])
         add("B", off["B"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * nx, sel, -1.0, "jac")
@@ -1736,7 +1732,8 @@ class _StructuredSQP:
         general = row_kind[ji] == 2
         if np.any(general & (k_col != k_row)):
             raise AssertionError("a general constraint couples two stages")
-        sel = np.flatnonzero(general & in_x[jj] & ~is_x0[jj])
+        general &= free[jj]
+        sel = np.flatnonzero(general & in_x[jj])
         add("C", off["C"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
         sel = np.flatnonzero(general & ~in_x[jj])
         add("D", off["D"][k_row[sel]] + row_pos[ji[sel]] + pos[jj[sel]] * ng_k[k_row[sel]], sel, 1.0, "jac")
@@ -1746,33 +1743,35 @@ class _StructuredSQP:
         if np.any(stage_of[hi] != stage_of[hj]):
             raise AssertionError("the Hessian of the Lagrangian couples two stages")
         k = stage_of[hi]
-        sel = np.flatnonzero(in_x[hi] & in_x[hj] & ~is_x0[hi] & ~is_x0[hj])
+        both_free = free[hi] & free[hj]
+        sel = np.flatnonzero(in_x[hi] & in_x[hj] & both_free)
         add("Q", off["Q"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nx, sel, 1.0, "hess")
-        sel = np.flatnonzero(~in_x[hi] & ~in_x[hj])
+        sel = np.flatnonzero(~in_x[hi] & ~in_x[hj] & both_free)
         add("R", off["R"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
-        sel = np.flatnonzero(~in_x[hi] & in_x[hj] & ~is_x0[hj])  # S_k: rows u, columns x (the mirror entries are implied)
+        sel = np.flatnonzero(~in_x[hi] & in_x[hj] & both_free)  # S_k: rows u, columns x (the mirror entries are implied)
         add("S", off["S"][k[sel]] + pos[hi[sel]] + pos[hj[sel]] * nu[k[sel]], sel, 1.0, "hess")
-        # x_0's step δ in stage 0 (b_0 -= J_x0 δ, bounds of stage 0's rows -= J_x0 δ, r_0 += H_u0,x0 δ),
-        # as (source nonzero, position of x_0's entry, destination) triplets
-        self._x0, self._x0_rows = x0, np.asarray(prob.idx_s, int)  # x_0 in w; the rows x_0 - s
-        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] == 1))
-        self._x0_b = (sel, pos[jj[sel]], row_pos[ji[sel]])
-        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] == 2))
-        self._x0_g = (sel, pos[jj[sel]], row_pos[ji[sel]])
-        sel = np.flatnonzero(is_x0[hj] & ~in_x[hi])
-        self._x0_r = (sel, pos[hj[sel]], pos[hi[sel]])
+        # the fixed variables' step δ in stage 0 (b_0 -= J_F δ, bounds of stage 0's rows -= J_F δ,
+        # r_0 += H_u0,F δ), as (source nonzero, position in δ, destination) triplets
+        self._fixed = fixed
+        self._fixed_rows = np.concatenate([prob.idx_s, prob.idx_a]).astype(int)  # x_0 - s, u_0 - a: in fixed's order
+        sel = np.flatnonzero(is_fixed[jj] & (row_kind[ji] == 1))
+        self._fixed_b = (sel, pos[jj[sel]], row_pos[ji[sel]])
+        sel = np.flatnonzero(is_fixed[jj] & (row_kind[ji] == 2))
+        self._fixed_g = (sel, pos[jj[sel]], row_pos[ji[sel]])
+        sel = np.flatnonzero(is_fixed[hj] & free[hi])  # stage 0 has no HPIPM states: u_0's rest and σ_0
+        self._fixed_r = (sel, pos[hj[sel]], pos[hi[sel]])
+        if np.any(k_row[self._fixed_b[0]] != 0) or np.any(k_row[self._fixed_g[0]] != 0):
+            raise AssertionError("x_0 or u_0 enters a row of another stage")
         self._nx1, self._nu0, self._ng0 = nx if N else 0, int(nu[0]), int(ng_k[0])
-        # the multiplier of x_0 = s: -(H d + ∇f + Jᵀλ)_x0 over the other rows (their J has no entry in x_0 = s's columns)
-        sel = np.flatnonzero(is_x0[hi])
-        self._x0_hd = (sel, pos[hi[sel]], hj[sel])
-        sel = np.flatnonzero(is_x0[jj] & (row_kind[ji] != 0))
-        self._x0_jl = (sel, pos[jj[sel]], ji[sel])
+        # their rows' multipliers: -(H d + ∇f + Jᵀλ) in them, over the other rows (the fixing rows are unit)
+        sel = np.flatnonzero(is_fixed[hi])
+        self._fixed_hd = (sel, pos[hi[sel]], hj[sel])
+        sel = np.flatnonzero(is_fixed[jj] & (row_kind[ji] != 0))
+        self._fixed_jl = (sel, pos[jj[sel]], ji[sel])
         self._jac_ij = ji, jj  # Jᵀλ = bincount(jj, J·λ[ji]) (J's nonzeros in CasADi's order)
         # masks of the infinite sides of the boxes and general rows
         qp_masks = {}
-        lbw_box, ubw_box = prob.lbw[self.w_of_box], prob.ubw[self.w_of_box]
-        lower_inf = np.where(self.box_var, np.isinf(lbw_box), False)
-        upper_inf = np.where(self.box_var, np.isinf(ubw_box), False)
+        lower_inf, upper_inf = np.isinf(prob.lbw[self.w_of_box]), np.isinf(prob.ubw[self.w_of_box])
         is_u = self.box_is_u
         qp_masks["lbu_mask"], qp_masks["ubu_mask"] = (~lower_inf[is_u]).astype(float), (~upper_inf[is_u]).astype(float)
         qp_masks["lbx_mask"], qp_masks["ubx_mask"] = (~lower_inf[~is_u]).astype(float), (~upper_inf[~is_u]).astype(float)
@@ -1813,9 +1812,8 @@ class _StructuredSQP:
             return np.concatenate([np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0),
                                    np.maximum(lbx - point, 0.0) + np.maximum(point - ubx, 0.0)])
 
-        finite_lb_box = np.where(self.box_var, lbx[self.w_of_box], 0.0)
-        finite_ub_box = np.where(self.box_var, ubx[self.w_of_box], 0.0)
-        inf_lb, inf_ub = ~np.isfinite(finite_lb_box), ~np.isfinite(finite_ub_box)
+        lb_box, ub_box = lbx[self.w_of_box], ubx[self.w_of_box]
+        inf_lb, inf_ub = ~np.isfinite(lb_box), ~np.isfinite(ub_box)
         lg_row, ug_row = lbg[self.g_of_lg], ubg[self.g_of_lg]
         inf_lg, inf_ug = ~np.isfinite(lg_row), ~np.isfinite(ug_row)
         is_u = self.box_is_u
@@ -1849,23 +1847,22 @@ class _StructuredSQP:
             data["b"][:n_b] = -g[self.g_of_b]
             data["q"][:n_x] = grad[self.w_of_x]
             data["r"][:n_u] = grad[self.w_of_u]
-            w_box, g_box = w[self.w_of_box], -g[np.maximum(self.box_row, 0)]
-            lb = np.where(self.box_var, np.where(inf_lb, 0.0, finite_lb_box - w_box), g_box)
-            ub = np.where(self.box_var, np.where(inf_ub, 0.0, finite_ub_box - w_box), g_box)
+            w_box = w[self.w_of_box]
+            lb, ub = np.where(inf_lb, 0.0, lb_box - w_box), np.where(inf_ub, 0.0, ub_box - w_box)
             data["lbu"][:self.n_box_u], data["ubu"][:self.n_box_u] = lb[is_u], ub[is_u]
             data["lbx"][:lb.size - self.n_box_u], data["ubx"][:lb.size - self.n_box_u] = lb[~is_u], ub[~is_u]
             g_rows = g[self.g_of_lg]
             data["lg"][:g_rows.size] = np.where(inf_lg, 0.0, lg_row - g_rows)
             data["ug"][:g_rows.size] = np.where(inf_ug, 0.0, ug_row - g_rows)
-            delta_x0 = -g[self._x0_rows]  # the step of x_0 (rows x_0 - s)
-            src, col, dest = self._x0_b
-            data["b"][:self._nx1] -= np.bincount(dest, jac[src] * delta_x0[col], self._nx1)
-            src, col, dest = self._x0_g
-            jx0 = np.bincount(dest, jac[src] * delta_x0[col], self._ng0)
-            data["lg"][:self._ng0] -= jx0
-            data["ug"][:self._ng0] -= jx0
-            src, col, dest = self._x0_r
-            data["r"][:self._nu0] += np.bincount(dest, hess[src] * delta_x0[col], self._nu0)
+            delta = -g[self._fixed_rows]  # the step of x_0 and u_0 (rows x_0 - s, u_0 - a)
+            src, col, dest = self._fixed_b
+            data["b"][:self._nx1] -= np.bincount(dest, jac[src] * delta[col], self._nx1)
+            src, col, dest = self._fixed_g
+            j_delta = np.bincount(dest, jac[src] * delta[col], self._ng0)
+            data["lg"][:self._ng0] -= j_delta
+            data["ug"][:self._ng0] -= j_delta
+            src, col, dest = self._fixed_r
+            data["r"][:self._nu0] += np.bincount(dest, hess[src] * delta[col], self._nu0)
             t_call = time.perf_counter()
             qp_status, qp_iter = qp.solve()
             t_hpipm += time.perf_counter() - t_call
@@ -1873,21 +1870,20 @@ class _StructuredSQP:
             iterations += 1
             qp_iterations += qp_iter
             step = np.empty(self.nw)
-            step[self._x0] = delta_x0
+            step[self._fixed] = delta
             step[self.w_of_x] = sol["x"][:n_x]
             step[self.w_of_u] = sol["u"][:n_u]
             lam_box = sol["lam_ub"][:lb.size] - sol["lam_lb"][:lb.size]
             lam_g_qp = np.zeros(self.ng)
             lam_g_qp[self.g_of_b] = -sol["pi"][:n_b]
             lam_g_qp[self.g_of_lg] = sol["lam_ug"][:g_rows.size] - sol["lam_lg"][:g_rows.size]
-            lam_g_qp[self.box_row[~self.box_var]] = lam_box[~self.box_var]
-            src, row, col = self._x0_hd
-            src_j, row_j, lam_row = self._x0_jl
-            n_x0 = self._x0.size
-            lam_g_qp[self._x0_rows] = -(grad[self._x0] + np.bincount(row, hess[src] * step[col], n_x0)
-                                        + np.bincount(row_j, jac[src_j] * lam_g_qp[lam_row], n_x0))
+            src, row, col = self._fixed_hd
+            src_j, row_j, lam_row = self._fixed_jl
+            n_fixed = self._fixed.size
+            lam_g_qp[self._fixed_rows] = -(grad[self._fixed] + np.bincount(row, hess[src] * step[col], n_fixed)
+                                           + np.bincount(row_j, jac[src_j] * lam_g_qp[lam_row], n_fixed))
             lam_x_qp = np.zeros(self.nw)
-            lam_x_qp[self.w_of_box[self.box_var]] = lam_box[self.box_var]
+            lam_x_qp[self.w_of_box] = lam_box
             if qp_status == 3 or not (np.isfinite(step).all() and np.isfinite(lam_box).all()):
                 status = f"QP_failed_{hpipm_qp.HPIPM_STATUS.get(qp_status, qp_status)}"
                 break

@@ -6,9 +6,9 @@ in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each confi
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
     linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct (each also
-                        on threads), sqp_hpipm_direct with HPIPM's mu0 = 1, and "sqp_hpipm_direct qp":
-                        mu0 = 1 with HPIPM's classical Riccati recursion (option ric_alg 0: right
-                        for this well-conditioned QP, not for hvac; see MPC), also on threads and
+                        on threads), and "sqp_hpipm_direct qp": sqp_hpipm_direct with
+                        HPIPM's classical Riccati recursion (option ric_alg 0, see MPC),
+                        also on threads and
                         on worker processes (solves and backward, MPCLayer backend "processes")
     chain_mass n_mass=3 N=10: sqp_hpipm (the default), sqp_hpipm + threads, + processes
 
@@ -48,10 +48,8 @@ torch.set_num_threads(1)
 COLUMNS = ("task", "solver", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
            "polished", "full_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
-DIRECT_MU0_1, DIRECT_QP = "sqp_hpipm_direct mu0=1", "sqp_hpipm_direct qp"
-SOLVER_VARIANTS = {  # row label -> (solver, options)
-    DIRECT_MU0_1: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0}),
-    DIRECT_QP: ("sqp_hpipm_direct", {"sqp_hpipm_direct.mu0": 1.0, "sqp_hpipm_direct.ric_alg": 0})}
+DIRECT_QP = "sqp_hpipm_direct qp"
+SOLVER_VARIANTS = {DIRECT_QP: ("sqp_hpipm_direct", {"sqp_hpipm_direct.ric_alg": 0})}  # row label -> (solver, options)
 
 
 @dataclasses.dataclass
@@ -96,7 +94,6 @@ def main(args: Args) -> list[dict]:
                ("linear_system", "sqp_hpipm", None, k, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, 1, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, k, "threads"),
-               ("linear_system", DIRECT_MU0_1, None, 1, "threads"),
                ("linear_system", DIRECT_QP, None, 1, "threads"), ("linear_system", DIRECT_QP, None, k, "threads"),
                ("linear_system", DIRECT_QP, None, k, "processes"),
                ("linear_system", "sqp_hpipm", False, 1, "threads"),
@@ -127,13 +124,18 @@ def main(args: Args) -> list[dict]:
                      "backend": backend, "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "polished": polished,
                      "full_lu": full_lu, "target": TARGETS[task]})
-    for mpc in layers.values():
-        mpc.close()
     print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
           f"{'failed':>6s} {'polished':>8s} {'full LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
         print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['full_lu']:9.0%}")
+    for (task, solver, jit), mpc in layers.items():  # one untimed pass: HPIPM's iterations per cold solve
+        if mpc.solver == "sqp_hpipm_direct":
+            qp_iterations = 0
+            for s in batches[task][0]:
+                mpc.solve(s)
+                qp_iterations += mpc._get_solver("V", mpc.solver, False).stats()["qp_iterations"]
+            print(f"{task} {solver}: {qp_iterations / args.batch:.2f} HPIPM iterations per solve")
     library = hpipm_qp.default_library_dir() or "CasADi's build"
     print(f"HPIPM of sqp_hpipm_direct: {library} (python hpipm_qp.py --fetch gets the AVX2 build)")
     for task, target in TARGETS.items():
@@ -141,6 +143,8 @@ def main(args: Args) -> list[dict]:
         base = next(r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False)
         print(f"{task}: best {best:.0f} samples/s ({best / base:.1f}x the jit=False baseline), target {target:.0f}: "
               f"{'met' if best >= target else 'NOT met'}")
+    for mpc in layers.values():
+        mpc.close()
     if args.out:
         write_csv(args.out, COLUMNS, rows)
     return rows

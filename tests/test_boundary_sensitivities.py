@@ -183,11 +183,11 @@ def one_sided_error(analytic: np.ndarray, fun, P0: np.ndarray, columns: np.ndarr
 
 @pytest.mark.parametrize("s", LONG_POLISH_STATES)
 def test_long_polishing_cascades_end_in_the_exact_active_set(s):
-    """The loose interior-point solution of sqp_hpipm_direct (mu0 1, the benchmark's fastest) is
+    """The loose interior-point solution of sqp_hpipm_direct is
     polished to a consistent active set, not given up as degenerate, and ∂π/∂θ and ∂π/∂s equal
     one-sided differences of the exact QP solution (the derivative of the piece the active set
     picks). Given up after 8 corrections, the rule's guess was off by 8e-6 to 4e-5."""
-    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct")
     sol = mpc.solve(np.asarray(s))
     assert sol.success
     kkt = mpc.active_set(sol)

@@ -154,7 +154,7 @@ def cold_linear_batch():
     """linear_system (N = 40, sqp_hpipm_direct) and 32 cold states uniform in its state bounds: most
     of their adjoints take the full-matrix LU (a kept state row whose slack sits at 0), some are polished."""
     from envs import linear_system
-    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct")
     S = np.random.default_rng(3).uniform(linear_system.S_LB, linear_system.S_UB, size=(32, 2))
     yield mpc, S
     mpc.close()

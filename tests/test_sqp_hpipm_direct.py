@@ -138,6 +138,49 @@ def test_eliminated_initial_state_has_the_right_multiplier(task):
             np.testing.assert_allclose(direct.value_state_gradient(sol), fd, rtol=1e-5, atol=1e-6, err_msg=task)
 
 
+@pytest.mark.parametrize("task", ["linear_system", "chain_mass"])
+def test_eliminated_action_has_the_right_multiplier(task):
+    """In the Q-problem u_0 = a is not an HPIPM variable either: the multipliers of u_0 = a and
+    x_0 = s give ∂Q/∂a and ∂Q/∂s, checked against central differences of Q by IPOPT at tol 1e-12
+    (step 1e-5), for an action away from the policy's, on closed-loop states."""
+    direct = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False)
+    ipopt = envs.make_mpc(task, solver="ipopt", tol=1e-12)
+    lo, hi = direct.ocp.u_lb, direct.ocp.u_ub
+    for s, ps in states_of(task, ipopt, 3, seed=6):
+        a = np.clip(ipopt.solve(s, p_stage=ps).u0 + 0.2 * (hi - lo), lo + 1e-3, hi - 1e-3)
+        sol = direct.solve(s, action=a, p_stage=ps)
+        assert sol.success and sol.solver == "sqp_hpipm_direct"
+
+        def q(s_, a_):
+            return ipopt.solve(s_, action=a_, p_stage=ps).value
+
+        for grad, x, n, fun in ((direct.value_state_gradient(sol), s, direct.nx, lambda v: q(v, a)),
+                                (direct.value_action_gradient(sol), a, direct.nu, lambda v: q(s, v))):
+            fd = np.array([(fun(x + 1e-5 * e) - fun(x - 1e-5 * e)) / 2e-5 for e in np.eye(n)])
+            np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6, err_msg=task)
+
+
+def test_q_solves_take_as_few_hpipm_iterations_as_v_solves():
+    """With u_0 = a as a box of equal bounds, HPIPM stopped at its limit of 100 iterations in most
+    cold linear_system Q-solves (mu0 1e2; 35.7 per Q-solve at mu0 1, the SQP still converged);
+    without it they take about as many as V-solves, to the value of IPOPT at tol 1e-10 without
+    bound relaxation (with it, IPOPT's value is 2e-5 lower: the slacks go to -1e-8)."""
+    from envs import linear_system
+
+    mpc = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct")
+    ipopt = envs.make_mpc("linear_system", N=40, solver="ipopt", tol=1e-10,
+                          solver_options={"ipopt.bound_relax_factor": 0.0})
+    iterations = {"V": 0, "Q": 0}
+    for s in np.random.default_rng(8).uniform(linear_system.S_LB, linear_system.S_UB, size=(8, 2)):
+        a = np.clip(mpc.solve(s).u0 + 0.3, -1.0, 1.0)
+        iterations["V"] += mpc._get_solver("V", "sqp_hpipm_direct", False).stats()["qp_iterations"]
+        sol = mpc.solve(s, action=a)
+        iterations["Q"] += mpc._get_solver("Q", "sqp_hpipm_direct", False).stats()["qp_iterations"]
+        assert sol.success
+        np.testing.assert_allclose(sol.value, ipopt.solve(s, action=a).value, rtol=1e-7, atol=1e-8)
+    assert iterations["Q"] < 1.2 * iterations["V"] < 1.2 * 20 * 8
+
+
 def test_nonconvex_cartpole_falls_back_where_the_qp_fails():
     """cartpole's swing-up has indefinite Hessians of the Lagrangian: HPIPM's Riccati factorization
     then fails (there is no Hessian regularization). Each such solve is reported and re-solved by
@@ -219,34 +262,33 @@ def test_bad_direct_options_are_named():
                       solver_options={"sqp_hpipm_direct.library_dir": "/nonexistent"})
 
 
-def test_mu0_option_same_solutions_fewer_hpipm_iterations():
-    """sqp_hpipm_direct.mu0 = 1 on linear_system's cold QPs (states spread over its state bounds):
-    the same u0 as the default mu0 and as IPOPT at tol 1e-10, in fewer HPIPM iterations (the
-    README's reason for the option). Measured: 198 against 234 iterations here (35.5 against 17.0
-    per QP while x_0 = s was an HPIPM box with equal bounds)."""
+def test_mu0_option_same_solutions_other_hpipm_iterations():
+    """sqp_hpipm_direct.mu0 reaches HPIPM: on linear_system's cold QPs (states spread over its
+    state bounds) mu0 = 1e2 gives the same u0 as the default 1 and as IPOPT at tol 1e-10, in more
+    HPIPM iterations (measured: 234 against 198 here; the default was 1e2 until x_0 = s left the QP)."""
     from envs import linear_system
 
     S = np.random.default_rng(5).uniform(linear_system.S_LB, linear_system.S_UB, size=(12, 2))
     default = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct")
-    small = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1.0})
+    large = envs.make_mpc("linear_system", N=40, solver="sqp_hpipm_direct", solver_options={"sqp_hpipm_direct.mu0": 1e2})
     ipopt = envs.make_mpc("linear_system", N=40, solver="ipopt", tol=1e-10)
     iterations = {}
-    for name, mpc in (("default", default), ("small", small)):
+    for name, mpc in (("default", default), ("large", large)):
         iterations[name] = 0
         for s in S:
             sol = mpc.solve(s)
             assert sol.success
             iterations[name] += mpc._get_solver("V", "sqp_hpipm_direct", False).stats()["qp_iterations"]
             np.testing.assert_allclose(sol.u0, ipopt.solve(s).u0, atol=1e-6)
-    assert iterations["small"] < 0.9 * iterations["default"]
+    assert iterations["default"] < 0.9 * iterations["large"]
 
 
 @pytest.mark.parametrize("task", ["linear_system", "hvac"])
 def test_classical_riccati_option_reaches_hpipm(task):
     """sqp_hpipm_direct.ric_alg = 0 (classical Riccati recursion): on linear_system's cold QPs
-    (mu0 1) the same u0 as the default square-root recursion and as IPOPT at tol 1e-12, though not
-    bitwise (so the flag reaches HPIPM). Not the default: of hvac's eight solves here, one u0 came
-    out 1e-5 off with it, 3e-8 without."""
+    the same u0 as the default square-root recursion and as IPOPT at tol 1e-12, though not
+    bitwise (so the flag reaches HPIPM); on hvac's closed-loop V- and Q-solves too (while x_0 = s
+    was an HPIPM box, one u0 in eight came out 1e-5 off with it, 3e-8 without)."""
     ipopt = envs.make_mpc(task, solver="ipopt", tol=1e-12)
     if task == "linear_system":
         from envs import linear_system
@@ -254,10 +296,9 @@ def test_classical_riccati_option_reaches_hpipm(task):
         states = [(s, None) for s in S]
     else:
         states = list(states_of(task, ipopt, 4, seed=2))
-    options = {"sqp_hpipm_direct.mu0": 1.0} if task == "linear_system" else {}
-    default = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options=options)
-    classical = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False, solver_options={
-        **options, "sqp_hpipm_direct.ric_alg": 0})
+    default = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False)
+    classical = envs.make_mpc(task, solver="sqp_hpipm_direct", fallback=False,
+                              solver_options={"sqp_hpipm_direct.ric_alg": 0})
     u0, errors = {}, {}
     for name, mpc in (("default", default), ("classical", classical)):
         u0[name], errors[name] = [], []
@@ -267,7 +308,5 @@ def test_classical_riccati_option_reaches_hpipm(task):
                 assert sol.success
                 u0[name].append(sol.u0)
                 errors[name].append(float(np.abs(sol.u0 - ipopt.solve(s, action=action, p_stage=ps).u0).max()))
-    assert max(errors["default"]) < 1e-6
+    assert max(errors["default"]) < 1e-6 and max(errors["classical"]) < 1e-6
     assert not np.array_equal(u0["default"], u0["classical"])
-    if task == "linear_system":  # (on hvac the classical recursion left one u0 1e-5 off)
-        assert max(errors["classical"]) < 1e-6
