@@ -1630,9 +1630,9 @@ class _StructuredSQP:
 
     Against CasADi's sqpmethod + 'hpipm' plugin (solver "sqp_hpipm"): that interface puts a box
     on every variable (±1e8 for an infinite bound) and builds HPIPM's workspace on every call.
-    Here the QP has boxes only where the NLP has finite bounds (u_0 = a becomes a box; x_0 = s
-    is no HPIPM variable at all, its known step moves into stage 0's data), every workspace is
-    allocated once, the QP data are scattered from the compiled
+    Here the QP has boxes only where the NLP has finite bounds (x_0 = s and, in the Q-problem,
+    u_0 = a are no HPIPM variables at all: their known steps move into stage 0's data), every
+    workspace is allocated once, the QP data are scattered from the compiled
     stage-wise Jacobian and Hessian (`_StageKKT.jac_fg_function`, `hessian_function`) by
     precomputed index maps, and the HPIPM build can be chosen (hpipm_qp: CasADi's generic one
     or an AVX2 one, 2.4-3.2x faster per iteration). The loop runs in Python and holds the GIL
