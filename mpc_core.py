@@ -1780,8 +1780,8 @@ class _StructuredSQP:
         self.qp.set_masks(**qp_masks)
         self.n_box_u = int(is_u.sum())
         # a QP at fixed (θ, p) (`_StageKKT.blocks_constant`): the Hessian and Jacobian blocks in
-        # `self.qp.data` stay valid while θ, p and p_stage (P from theta_in_P on) do not change
-        self._blocks_constant, self._blocks_key_start = stages.blocks_constant, prob.theta_in_P.start
+        # `self.qp.data` stay valid while `stages.blocks_key(p)` does not change
+        self._blocks_key_of = stages.blocks_key if stages.blocks_constant else None
         self._blocks_key: bytes | None = None  # the key of the blocks now in self.qp.data
         self._stats: dict = {}
 
@@ -1822,7 +1822,7 @@ class _StructuredSQP:
             status = "Non_finite_at_initial_point"
         else:
             viol = infeasibility(w)
-        blocks_key = p[self._blocks_key_start:].tobytes() if self._blocks_constant else None
+        blocks_key = None if self._blocks_key_of is None else self._blocks_key_of(p)
         hess = hs.outputs[0]
         ji, jj = self._jac_ij
         while status == "unknown":
@@ -2149,17 +2149,10 @@ class _StageKKT:
         """`factorization` of the blocks at (w, lam_g, P) (read-only: it may be shared). With
         `blocks_constant` K depends on θ, p and the active set only: the last
         FACTORIZATION_CACHE_SIZE are kept by those (256 cold linear_system states had 89 active sets)."""
-        blocks = self.blocks(w, lam_g, P)
         if not self.blocks_constant:
-            return self.factorization(blocks, mask)
-        key = P[self.theta_in_P.start:].tobytes() + mask.tobytes()
-        cache = self._factorization_cache
-        cached = cache.get(key)
-        if cached is None:
-            cached = self.factorization(blocks, mask)
-            # a new dict, not an update (as in `blocks`)
-            self._factorization_cache = dict(list(cache.items())[1 - FACTORIZATION_CACHE_SIZE:] + [(key, cached)])
-        return cached
+            return self.factorization(self.blocks(w, lam_g, P), mask)
+        return self._cached("_factorization_cache", FACTORIZATION_CACHE_SIZE, self.blocks_key(P) + mask.tobytes(),
+                            lambda: self.factorization(self.blocks(w, lam_g, P), mask))
 
     def singular_stage_block(self, keep_rows: np.ndarray, free: np.ndarray) -> bool:
         """Whether the Riccati recursion meets a singular stage block at this active set: a kept
@@ -2355,15 +2348,23 @@ class _StageKKT:
         (read-only: with `blocks_constant` the same arrays are returned for the same θ and p)."""
         if not self.blocks_constant:
             return self._point_blocks(w, lam_g, P)
-        key = P[self.theta_in_P.start:].tobytes()  # θ, p and p_stage: all but s and a
-        cache = self._blocks_cache
-        cached = cache.get(key)
-        if cached is None:
-            cached = self._point_blocks(w, lam_g, P)
-            # a new dict, not an update: threads may read the old one meanwhile (no lock, so that a
-            # worker process forked while another thread fills the cache cannot inherit it held)
-            self._blocks_cache = dict(list(cache.items())[1 - BLOCKS_CACHE_SIZE:] + [(key, cached)])
-        return cached
+        return self._cached("_blocks_cache", BLOCKS_CACHE_SIZE, self.blocks_key(P),
+                            lambda: self._point_blocks(w, lam_g, P))
+
+    def blocks_key(self, P: np.ndarray) -> bytes:
+        """What constant blocks (`blocks_constant`) depend on: θ, p and p_stage, all of P but s and a."""
+        return P[self.theta_in_P.start:].tobytes()
+
+    def _cached(self, name: str, size: int, key: bytes, compute):
+        """getattr(self, name)[key], computed on a miss and kept among the last `size`. The dict is
+        replaced, not updated: threads may read the old one meanwhile (no lock, so that a worker
+        process forked while another thread fills a cache cannot inherit it held)."""
+        cache = getattr(self, name)
+        value = cache.get(key)
+        if value is None:
+            value = compute()
+            setattr(self, name, dict(list(cache.items())[1 - size:] + [(key, value)]))
+        return value
 
     def _point_blocks(self, w: np.ndarray, lam_g: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
         th, PL = self._split_P(P)

@@ -14,6 +14,7 @@ import pytest
 import envs
 import hpipm_qp
 from hpipm_qp import OcpQp, OcpQpDims
+from test_mpc_core import central_fd  # central differences, step FD_STEP = 1e-5
 
 TASKS = ("linear_system", "chain_mass", "hvac")  # cstr has terminal constraints; cartpole: see below
 AVX2_DIR = hpipm_qp.fetched_dir()
@@ -128,11 +129,7 @@ def test_eliminated_initial_state_has_the_right_multiplier(task):
     for s, ps in states_of(task, ipopt, 3, seed=4):
         cold = direct.solve(s, p_stage=ps)
         warm = direct.solve(s, p_stage=ps, warm_start=direct.shift(cold))
-        fd = np.zeros(direct.nx)
-        for i in range(direct.nx):
-            e = np.zeros(direct.nx)
-            e[i] = 1e-5
-            fd[i] = (ipopt.solve(s + e, p_stage=ps).value - ipopt.solve(s - e, p_stage=ps).value) / 2e-5
+        fd = central_fd(lambda v: ipopt.solve(v, p_stage=ps).value, s).ravel()
         for sol in (cold, warm):
             assert sol.success and sol.solver == "sqp_hpipm_direct"
             np.testing.assert_allclose(direct.value_state_gradient(sol), fd, rtol=1e-5, atol=1e-6, err_msg=task)
@@ -154,10 +151,9 @@ def test_eliminated_action_has_the_right_multiplier(task):
         def q(s_, a_):
             return ipopt.solve(s_, action=a_, p_stage=ps).value
 
-        for grad, x, n, fun in ((direct.value_state_gradient(sol), s, direct.nx, lambda v: q(v, a)),
-                                (direct.value_action_gradient(sol), a, direct.nu, lambda v: q(s, v))):
-            fd = np.array([(fun(x + 1e-5 * e) - fun(x - 1e-5 * e)) / 2e-5 for e in np.eye(n)])
-            np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6, err_msg=task)
+        for grad, x, fun in ((direct.value_state_gradient(sol), s, lambda v: q(v, a)),
+                             (direct.value_action_gradient(sol), a, lambda v: q(s, v))):
+            np.testing.assert_allclose(grad, central_fd(fun, x).ravel(), rtol=1e-5, atol=1e-6, err_msg=task)
 
 
 def test_q_solves_take_as_few_hpipm_iterations_as_v_solves():
