@@ -8,6 +8,7 @@ import random
 import signal
 import threading
 from dataclasses import fields
+from typing import Callable
 
 import numpy as np
 import torch
@@ -76,15 +77,28 @@ def set_rng_states(states: dict, rng: np.random.Generator, env):
     env.action_space.np_random.bit_generator.state = states["action_space"]
 
 
-def stop_on_signals() -> threading.Event:
+INTERRUPT_AFTER_S = 5.0  # a step still running this long after SIGINT/SIGTERM has its solves interrupted [s]
+
+
+def stop_on_signals(on_signal: Callable[[], None] | None = None) -> threading.Event:
     """SIGINT (Ctrl-C) and SIGTERM set the returned event instead of killing the run: the training
-    loop stops after the current step and the run writes its checkpoint and results so far."""
+    loop stops after the current step and the run writes its checkpoint and results so far.
+    If that step is still running INTERRUPT_AFTER_S later (a hung or slow solve), on_signal (e.g.
+    MPC.interrupt) is called: the solve in progress ends and the step's remaining solves fail at
+    once, so the run still ends and writes its checkpoint (of a step whose failed solves left it
+    consistent but different from an uninterrupted run's). A step that ends in time is the same
+    as without the signal, so --resume continues exactly. `release_signals` undoes it."""
     stop = threading.Event()
+    stop.timer = None
     if threading.current_thread() is threading.main_thread():
         previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
 
         def handler(signum, frame):
             stop.set()
+            if on_signal is not None and stop.timer is None:
+                stop.timer = threading.Timer(INTERRUPT_AFTER_S, on_signal)
+                stop.timer.daemon = True
+                stop.timer.start()
             for sig, old in previous.items():  # a second signal acts as usual
                 signal.signal(sig, old)
 
@@ -92,6 +106,14 @@ def stop_on_signals() -> threading.Event:
             signal.signal(sig, handler)
         stop.previous = previous
     return stop
+
+
+def release_signals(stop: threading.Event) -> None:
+    """The signal handlers as they were before stop_on_signals, and no pending interrupt."""
+    if stop.timer is not None:
+        stop.timer.cancel()
+    for sig, handler in getattr(stop, "previous", {}).items():
+        signal.signal(sig, handler)
 
 
 def load_saved(path: str, flag: str, script: str) -> dict:

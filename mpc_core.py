@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import ctypes
 import dataclasses
 import hashlib
 import itertools
@@ -34,6 +35,7 @@ import pickle
 import platform
 import queue
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
@@ -67,6 +69,20 @@ HPIPM_TOL_COMP = 1e-12  # HPIPM's complementarity tolerance in sqp_hpipm_direct 
 # iterations, their u0 came within 3e-8, 4e-9, 4e-10 of the exact QP's, and 61 %, 34 %, 18 % needed polishing)
 # IPOPT's statuses that we accept as a solution.
 IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# Bounded solves (MPC option time_limit). Each solver call ends within the limit: IPOPT by its max_wall_time,
+# sqp_hpipm by an iteration callback (compiled C, ~free), sqp_hpipm_direct by its own loop, and the solvers
+# in GUARDED_SOLVERS, which have no time limit of their own, by running in a guard process that is killed
+# and replaced when a call overruns (fatrop: on a NaN evaluation at its starting point it loops forever,
+# whatever its max_iter; measured on a 1-state OCP, CasADi 3.8.2).
+DEFAULT_TIME_LIMIT = 10.0  # wall-time limit of one solver call [s]: ~100x the slowest cold solve measured
+# here (chain_mass n_mass 6, N 40, IPOPT: 0.1-0.16 s), ~1000x a closed-loop warm solve (1.5-9 ms)
+GUARDED_SOLVERS = ("fatrop",)
+TIMEOUT_STATUS = "Time_Limit_Exceeded"  # status of a solve that reached time_limit
+NONFINITE_STATUS = "Non_finite_initial_point"  # status of a solve whose f or g is NaN/inf at its starting point
+INTERRUPTED_STATUS = "Interrupted"  # status of a solve ended or skipped by MPC.interrupt()
+# the solvers' own statuses of the same two causes (IPOPT's, sqp_hpipm_direct's)
+TIMEOUT_STATUSES = (TIMEOUT_STATUS, "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
+NONFINITE_STATUSES = (NONFINITE_STATUS, "Invalid_Number_Detected", "Non_finite_step")
 Q_FROM_V = "Q_from_V"  # status of a Q-solution taken from the V-solution at the same point (see MPC.solve)
 # Active sets and KKT solves of the policy sensitivities (see MPC.active_set).
 AMBIGUITY_RATIO = 1e2  # multiplier and distance within this factor of each other: the active set is ambiguous
@@ -257,7 +273,8 @@ class Solution:
     """One solve of the V-problem (action is None) or the Q-problem (u0 = action).
 
     Public fields: success, status, iterations, solve_time [s], u0 (nu,), value (float),
-    x (N+1, nx), u (N, nu). The primal-dual internals (w, lam_g, lam_x in the layout of the
+    x (N+1, nx), u (N, nu); timed_out, nonfinite: whether a solver call behind it (the first
+    attempt or the IPOPT fallback) reached the time limit or met NaN/inf values. The primal-dual internals (w, lam_g, lam_x in the layout of the
     problem that was solved, and the parameter vector P = [s, a, θ, p]) make the solution
     a valid warm start and let the MPC compute sensitivities without re-solving.
     """
@@ -277,6 +294,8 @@ class Solution:
     P: np.ndarray
     solver: str = "ipopt"
     g: np.ndarray | None = dataclasses.field(default=None, repr=False)  # constraint values at w (from the solver)
+    timed_out: bool = False  # a solver call behind this solution reached MPC.time_limit (TIMEOUT_STATUSES)
+    nonfinite: bool = False  # one met NaN/inf values of f or g (NONFINITE_STATUSES)
     _kkt: Any = dataclasses.field(default=None, repr=False, compare=False)  # cached ActiveSet
 
     @property
@@ -375,6 +394,13 @@ class MPC:
             C source: the first process compiles for seconds (~15 s for chain_mass with
             n_mass=5), later ones with the same problem load it (`compile_stats()`).
             `self.jit` is the resolved bool.
+        time_limit: wall-time limit of each solver call [s] (DEFAULT_TIME_LIMIT; None: unbounded,
+            the code path without the mechanism, for benchmarks). A call that reaches it fails with
+            `timed_out` set (status in TIMEOUT_STATUSES) and is not retried with IPOPT, so that
+            `solve` ends within about the limit; see GUARDED_SOLVERS for how each solver is bounded.
+            A starting point where f or g is not finite fails at once (`nonfinite`, NONFINITE_STATUS);
+            the IPOPT fallback then starts cold. `solve_timeouts` and `solve_nonfinite` count both
+            kinds of solves; `interrupt()` ends the running solver calls and fails the next ones.
 
     Solves and sensitivities may run in several threads at once (`solve_batch(workers=...)`,
     `parallel_map`): each thread builds its own solver instances, and Functions built on
@@ -394,12 +420,17 @@ class MPC:
         active_set_tol: float = 1e-12,
         jit: bool | None = None,
         p_stage0: Mapping[str, Any] | None = None,
+        time_limit: float | None = DEFAULT_TIME_LIMIT,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
         if solver in ("sqp_hpipm", "sqp_hpipm_direct") and ocp.nhf > 0:  # no terminal-stage slacks in either
             raise ValueError(f"solver {solver!r} does not support terminal constraints (h_terminal); "
                              "use 'ipopt' or 'fatrop'")
+        if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, (int, float))
+                                       or not 0 < time_limit < np.inf):
+            raise ValueError(f"time_limit must be a positive number of seconds or None, got {time_limit!r}")
+        self.time_limit = None if time_limit is None else float(time_limit)
         self.ocp, self.solver, self.fallback = ocp, solver, fallback
         self.tol, self.max_iter, self.active_set_tol = float(tol), int(max_iter), float(active_set_tol)
         self.jit = _resolve_jit(jit)
@@ -455,6 +486,12 @@ class MPC:
         self._pool_workers = 0
         self._count_lock = threading.Lock()
         self.degenerate_gradients = 0  # sensitivities so far whose KKT matrix was singular or ill-conditioned
+        self.solve_timeouts = 0  # solves so far with a solver call that reached time_limit (Solution.timed_out)
+        self.solve_nonfinite = 0  # solves so far with a solver call that met NaN/inf (Solution.nonfinite)
+        self._interrupt = threading.Event()  # set by interrupt()
+        self._guards: list[_GuardProcess] = []  # every thread's guard process (GUARDED_SOLVERS)
+        self._fg: dict[str, _BufferedFunction] = {}  # f and g of each problem, for the starting-point check
+        self._deadline_setters: dict[str, Any] = {}  # problem kind -> its sqp_hpipm deadline callback's setter
         # worker processes of solve_batch / policy_vjps_batch (see _process_map)
         self._processes: list[_WorkerProcess] | None = None
         self._processes_config: tuple = ()
@@ -588,7 +625,7 @@ class MPC:
                         library_dir = hpipm_qp.default_library_dir()
                     solvers[key] = _StructuredSQP(prob, prob.stage_kkt(self.jit), tol_nlp, self.max_iter,
                                                   min(HPIPM_TOL, tol_nlp), HPIPM_MODE, self._direct_mu0, library_dir,
-                                                  self._direct_ric_alg)
+                                                  self._direct_ric_alg, self.time_limit, self._interrupt)
                     return solvers[key]
                 if key not in self._solver_specs:
                     self._solver_specs[key] = self._solver_spec(*key)
@@ -605,6 +642,8 @@ class MPC:
         if solver == "ipopt":
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": tol_nlp,
                          "ipopt.max_iter": self.max_iter})
+            if self.time_limit is not None:
+                opts["ipopt.max_wall_time"] = self.time_limit
             if warm:
                 opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
                              "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_bound_frac": 1e-9,
@@ -620,6 +659,9 @@ class MPC:
                                            "hpipm": {"mode": HPIPM_MODE, "iter_max": 100, "res_g_max": qp_tol,
                                                      "res_b_max": qp_tol, "res_d_max": qp_tol,
                                                      "res_m_max": qp_tol}}})
+            deadline = None if self.time_limit is None else _deadline_callback(prob.nw, prob.ng, prob.P.numel())
+            if deadline is not None:  # stops the SQP once the calling thread's deadline has passed
+                opts["iteration_callback"], self._deadline_setters[kind] = deadline
         else:  # fatrop
             opts.update({"structure_detection": "manual", **prob.stage_structure,
                          "equality": [bool(e) for e in prob.is_equality],
@@ -659,7 +701,10 @@ class MPC:
 
         Returns a Solution. A failed solve returns success=False with u0 clipped into the
         input bounds (from the last iterate, else the warm start, else the bound midpoint);
-        it never raises. Malformed input raises ValueError.
+        it never raises. Malformed input raises ValueError. A failed structured solve is
+        retried with IPOPT (`fallback`), cold if the failure was a non-finite starting point,
+        and not at all if it reached the time limit or the MPC was interrupted; when the retry
+        of a non-finite warm start fails too, u0 stays the warm start's (the last good plan's).
 
         A Q-solve whose warm start is a successful V-solution with the same s, θ, p and p_stage
         and whose action is that solution's u0 needs no solver call: the V-solution is then the
@@ -684,12 +729,35 @@ class MPC:
             if reused is not None:
                 return reused
         sol = self._solve_nlp(kind, self.solver, P, warm_start)
-        if not sol.success and self.fallback and self.solver != "ipopt":
-            retry = self._solve_nlp(kind, "ipopt", P, warm_start)
+        if (not sol.success and self.fallback and self.solver != "ipopt" and not sol.timed_out
+                and sol.status != INTERRUPTED_STATUS):
+            retry = self._solve_nlp(kind, "ipopt", P, None if sol.nonfinite else warm_start)
             retry.iterations += sol.iterations
             retry.solve_time += sol.solve_time
+            retry.timed_out |= sol.timed_out
+            retry.nonfinite |= sol.nonfinite
+            if not retry.success and sol.nonfinite:
+                retry.u0 = sol.u0
             sol = retry
+        self._count(sol)
         return sol
+
+    def _count(self, sol: Solution) -> None:
+        """Count a solve's timeouts and non-finite evaluations (solve_timeouts, solve_nonfinite)."""
+        if sol.timed_out or sol.nonfinite:
+            with self._count_lock:
+                self.solve_timeouts += sol.timed_out
+                self.solve_nonfinite += sol.nonfinite
+
+    def interrupt(self) -> None:
+        """End the running solver calls as soon as they can be (guard processes at once, IPOPT and
+        the SQPs within their time limit) and fail every later solve with INTERRUPTED_STATUS: what a
+        training script's SIGINT/SIGTERM handler calls so that the run stops within a solve limit."""
+        self._interrupt.set()
+
+    @property
+    def interrupted(self) -> bool:
+        return self._interrupt.is_set()
 
     def _q_from_v(self, sol_v: Solution, P: np.ndarray) -> Solution | None:
         """The Q-solution at P from the V-solution `sol_v` when they are the same point (see
@@ -751,20 +819,48 @@ class MPC:
     def _solve_nlp(self, kind: str, solver: str, P: np.ndarray, warm_start: Solution | None,
                    tol: float | None = None) -> Solution:
         prob = self._problems[kind]
-        nlpsol = self._get_solver(kind, solver, warm_start is not None, tol)
+        key = (kind, solver, warm_start is not None, tol)
+        nlpsol = self._get_solver(*key)
         guess = self._initial_guess(kind, P, warm_start)
+        inputs = {"p": P, "lbx": prob.lbw, "ubx": prob.ubw, "lbg": prob.lbg, "ubg": prob.ubg, **guess}
+        limit = self.time_limit
+        guarded = limit is not None and solver in GUARDED_SOLVERS
+        guard = self._guard_process(key) if guarded else None  # (forked before the clock starts)
         t0 = time.perf_counter()
+        res = None
         try:
-            res, stats = nlpsol(p=P, lbx=prob.lbw, ubx=prob.ubw, lbg=prob.lbg, ubg=prob.ubg, **guess)
+            if self._interrupt.is_set():
+                status = INTERRUPTED_STATUS
+            elif limit is None:
+                res, stats = nlpsol(**inputs)
+            elif guarded:
+                status = NONFINITE_STATUS if not self._finite_at(kind, guess["x0"], P) else None
+                if status is None:
+                    res, stats = guard.call(key, inputs, t0 + limit, self._interrupt)
+            else:
+                if solver == "sqp_hpipm" and kind in self._deadline_setters:
+                    self._deadline_setters[kind](limit)
+                res, stats = nlpsol(**inputs)
+        except _GuardTimeout:
+            status = TIMEOUT_STATUS
+        except _GuardInterrupted:
+            status = INTERRUPTED_STATUS
+        except RuntimeError as err:  # an exception inside the solver plugin
+            status = f"exception: {str(err).splitlines()[-1][:200]}"
+        solve_time = time.perf_counter() - t0
+        if res is not None:
             status = str(stats.get("return_status", "unknown"))
             success = bool(stats.get("success", False)) or status in IPOPT_SUCCESS
             iterations = int(stats.get("iter_count", 0))
             w, lam_g, lam_x, g, value = res["x"], res["lam_g"], res["lam_x"], res["g"], float(res["f"][0])
-        except RuntimeError as err:  # an exception inside the solver plugin
-            status, success, iterations = f"exception: {str(err).splitlines()[-1][:200]}", False, 0
+            if status == "User_Requested_Stop":  # sqp_hpipm's deadline callback
+                status = TIMEOUT_STATUS
+        else:
+            success, iterations = False, 0
             w = guess["x0"].copy()
             lam_g, lam_x, value, g = np.zeros(prob.ng), np.zeros(prob.nw), np.nan, None
-        solve_time = time.perf_counter() - t0
+        if limit is not None and solve_time > limit and status not in TIMEOUT_STATUSES:  # never silent
+            status, success = TIMEOUT_STATUS, False
         finite = np.isfinite(w).all() and np.isfinite(lam_g).all() and np.isfinite(lam_x).all()
         if not finite:
             success = False
@@ -777,7 +873,33 @@ class MPC:
         return Solution(
             success=success, status=status, iterations=iterations, solve_time=solve_time,
             u0=u0, value=value, x=w[prob.idx_x], u=w[prob.idx_u], kind=kind,
-            w=w, lam_g=lam_g, lam_x=lam_x, P=P, solver=solver, g=g if finite else None)
+            w=w, lam_g=lam_g, lam_x=lam_x, P=P, solver=solver, g=g if finite else None,
+            timed_out=status in TIMEOUT_STATUSES, nonfinite=status in NONFINITE_STATUSES)
+
+    def _finite_at(self, kind: str, w: np.ndarray, P: np.ndarray) -> bool:
+        """Whether f and g of problem `kind` are finite at the point w (one evaluation)."""
+        if kind not in self._fg:
+            with _BUILD_LOCK:
+                prob = self._problems[kind]  # compiled with jit: ~1 % of a cstr warm solve in CasADi's VM
+                self._fg[kind] = _BufferedFunction(_stage_function(f"mpc_{kind}_fg", [prob.w, prob.P],
+                                                                   [prob.f, prob.g], self.jit))
+        f, g = self._fg[kind](w, P)
+        return bool(np.isfinite(f).all() and np.isfinite(g).all())
+
+    def _guard_process(self, key: tuple) -> "_GuardProcess":
+        """The calling thread's guard process, forked anew if it has none, is not this process's
+        (a worker process forked from it), died, or lacks the solver `key` (built here first)."""
+        guard = getattr(self._thread_local, "guard", None)
+        if guard is None or not guard.usable(key):
+            if guard is not None:
+                guard.close()
+            with self._count_lock:
+                self._guards = [g for g in self._guards if g is not guard]
+            guard = _GuardProcess(self, set(self._thread_local.solvers))
+            self._thread_local.guard = guard
+            with self._count_lock:
+                self._guards.append(guard)
+        return guard
 
     def shift(self, sol: Solution) -> Solution:
         """A warm start for the next closed-loop step: every stage moved one step forward.
@@ -891,6 +1013,7 @@ class MPC:
         results: list = [None] * len(items)
         start = 0
         inflight: dict[_WorkerProcess, collections.deque] = {worker: collections.deque() for worker in pool}
+        interrupted = False
 
         def next_chunk() -> range:
             nonlocal start
@@ -904,11 +1027,17 @@ class MPC:
                 results[i] = getattr(self, method)(*items[i])
 
         def fail(worker: _WorkerProcess, err: Exception) -> None:
-            """Take the worker's chunks back and stop using it."""
-            if not self._processes_failed:
-                warnings.warn(f"an MPC worker process failed ({err!r}); its items are solved in this process, "
-                              "and this MPC uses threads from now on", RuntimeWarning, stacklevel=4)
-            self._processes_failed = True
+            """Take the worker's chunks back and stop using it (after MPC.interrupt(): kill it; its
+            items then fail at once here, and the next batch forks new workers)."""
+            nonlocal interrupted
+            if isinstance(err, _GuardInterrupted):
+                interrupted = True
+                worker.process.kill()
+            else:
+                if not self._processes_failed:
+                    warnings.warn(f"an MPC worker process failed ({err!r}); its items are solved in this process, "
+                                  "and this MPC uses threads from now on", RuntimeWarning, stacklevel=4)
+                self._processes_failed = True
             pool.remove(worker)
             for chunk in inflight.pop(worker):
                 run_here(chunk)
@@ -918,8 +1047,10 @@ class MPC:
             try:
                 while inflight[worker] and (wait or worker.ready()):
                     chunk = inflight[worker][0]
-                    for i, result in zip(chunk, worker.result(), strict=True):
+                    for i, result in zip(chunk, worker.result(self._interrupt), strict=True):
                         results[i] = result
+                        if method == "solve":  # counted in the worker's copy of this MPC, not here
+                            self._count(result)
                     inflight[worker].popleft()
                 while not wait and len(inflight[worker]) < 2 and start < len(items):
                     chunk = next_chunk()
@@ -937,7 +1068,7 @@ class MPC:
                 serve(worker, wait=False)
         for worker in list(pool):
             serve(worker, wait=True)
-        if self._processes_failed:
+        if self._processes_failed or interrupted:
             self.close()
         return results
 
@@ -947,7 +1078,7 @@ class MPC:
 
     def _worker_processes(self, n: int) -> list["_WorkerProcess"]:
         """n worker processes forked from this process (see `_process_map`)."""
-        config = (n, self.solver, self.tol, self.max_iter, self.fallback, self.active_set_tol)
+        config = (n, self.solver, self.tol, self.max_iter, self.fallback, self.active_set_tol, self.time_limit)
         if self._processes is None or self._processes_config != config:
             self.close()
             _FORKED_MPCS[id(self)] = self
@@ -997,6 +1128,10 @@ class MPC:
             for worker in self._processes:
                 worker.close()
             self._processes = None
+        with self._count_lock:
+            guards, self._guards = self._guards, []
+        for guard in guards:
+            guard.close()
 
     def __getstate__(self) -> dict:
         raise TypeError("MPC objects are not picklable (they hold CasADi solvers and threads)")
@@ -1344,7 +1479,7 @@ class _WorkerProcess:
     Solutions of a chunk waits for the worker to read them, and the caller can meanwhile work on
     its own chunk (the write releases the GIL)."""
 
-    POLL_S = 1.0  # how often `result` checks that the process is still alive while it waits
+    POLL_S = 0.05  # how often `result` checks MPC.interrupt() and that the process is alive while it waits
 
     def __init__(self, mpc_id: int) -> None:
         context = multiprocessing.get_context("fork")
@@ -1376,10 +1511,13 @@ class _WorkerProcess:
         """Whether the oldest pending result can be read without waiting."""
         return self.pending > 0 and self.conn.poll(0)
 
-    def result(self) -> list:
-        """The oldest pending request's results (waits for them)."""
+    def result(self, interrupt: threading.Event | None = None) -> list:
+        """The oldest pending request's results (waits for them; raises _GuardInterrupted once
+        `interrupt` is set)."""
         self.pending -= 1
         while not self.conn.poll(self.POLL_S):
+            if interrupt is not None and interrupt.is_set():
+                raise _GuardInterrupted()
             if self._send_error is not None:
                 raise RuntimeError(f"worker process {self.process.pid} did not take a request: {self._send_error!r}")
             if not self.process.is_alive():
@@ -1420,6 +1558,110 @@ def _worker_loop(conn: Any, mpc_id: int) -> None:
         except Exception as err:
             reply = (False, repr(err))
         conn.send(reply)
+
+
+class _GuardTimeout(Exception):
+    """A guarded solver call reached its deadline (the guard process was killed)."""
+
+
+class _GuardInterrupted(Exception):
+    """A guarded solver call was ended by MPC.interrupt() (the guard process was killed)."""
+
+
+class _GuardProcess:
+    """A process forked from the calling thread that makes that thread's solver calls of the
+    GUARDED_SOLVERS one at a time, so that a call that overruns its deadline can be ended: the
+    process is killed, and the thread's next call forks a new one (MPC._guard_process).
+
+    The fork copies this MPC with the thread's solvers as they are (`keys`: their keys), so a
+    request carries only the solver's key and its inputs, and a reply its outputs and statistics.
+    A call costs ~0.9 ms more than the same solve in this process (cstr: 9.3 ms, about 10 %;
+    measured: 0.25 ms from the request to the solve's start in the guard, 0.4 ms from its end to
+    the reply read here, ~0.1 ms of both pickling; the rest is the processes' wake-ups on these
+    VMs, which busy polling here did not shorten). The process ignores
+    SIGINT and SIGTERM (the parent handles them) and dies with the parent (PR_SET_PDEATHSIG)."""
+
+    POLL_S = 0.05  # how often a waiting call checks MPC.interrupt() [s]
+
+    def __init__(self, mpc: "MPC", keys: set) -> None:
+        self.conn, child_end = multiprocessing.Pipe()
+        self.keys, self.owner, self.exitcode = keys, os.getpid(), None
+        with _BUILD_LOCK:  # fork while no thread is building a CasADi Function
+            # os.fork, not multiprocessing.Process: a worker process of solve_batch (a daemon) may not
+            # start Processes, and it needs guards of its own
+            self.pid = os.fork()
+        if self.pid == 0:  # the guard process
+            code = 1
+            try:
+                self.conn.close()
+                _guard_loop(child_end, mpc)
+                code = 0
+            finally:
+                os._exit(code)
+        child_end.close()
+
+    def is_alive(self) -> bool:
+        if self.exitcode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.exitcode = os.waitstatus_to_exitcode(status)
+        return self.exitcode is None
+
+    def usable(self, key: tuple) -> bool:
+        return os.getpid() == self.owner and key in self.keys and self.is_alive()
+
+    def call(self, key: tuple, inputs: dict, deadline: float, interrupt: threading.Event) -> tuple[dict, dict]:
+        """The solver's (outputs, stats) for `inputs`; raises _GuardTimeout once time.perf_counter()
+        passes `deadline`, _GuardInterrupted once `interrupt` is set, RuntimeError if it failed."""
+        self.conn.send_bytes(pickle.dumps((key, inputs), protocol=pickle.HIGHEST_PROTOCOL))
+        while not self.conn.poll(min(self.POLL_S, max(deadline - time.perf_counter(), 0.0))):
+            if interrupt.is_set():
+                self.close()
+                raise _GuardInterrupted()
+            if time.perf_counter() >= deadline:
+                self.close()
+                raise _GuardTimeout()
+            if not self.is_alive():
+                raise RuntimeError(f"the solver's guard process died (exit code {self.exitcode})")
+        try:
+            ok, value = pickle.loads(self.conn.recv_bytes())
+        except EOFError:
+            raise RuntimeError("the solver's guard process died") from None
+        if not ok:
+            raise RuntimeError(value)
+        return value
+
+    def close(self) -> None:
+        """End the process at once (it may be in the middle of a call that never ends)."""
+        if os.getpid() == self.owner and self.is_alive():
+            os.kill(self.pid, signal.SIGKILL)
+            self.exitcode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+        self.conn.close()
+
+
+def _guard_loop(conn: Any, mpc: "MPC") -> None:
+    """The body of a _GuardProcess: receive (solver key, inputs), send back (True, (outputs,
+    stats)) or (False, the error message), until the parent's end closes."""
+    import gc
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:  # Linux: die with the parent, even when it is killed
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    gc.freeze()
+    solvers = mpc._thread_local.solvers
+    while True:
+        try:
+            key, inputs = pickle.loads(conn.recv_bytes())
+        except EOFError:
+            return
+        try:
+            res, stats = solvers[key](**inputs)
+            reply = (True, (res, {k: v for k, v in stats.items() if isinstance(v, (bool, int, float, str))}))
+        except Exception as err:  # noqa: BLE001 (a solver plugin's exception goes back to the caller)
+            reply = (False, f"{type(err).__name__}: {str(err).splitlines()[-1][:200] if str(err) else ''}")
+        conn.send_bytes(pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 def _as_column(expr: Any, name: str) -> ca.SX:
@@ -1658,10 +1900,12 @@ class _StructuredSQP:
 
     def __init__(self, prob: "_Transcription", stages: "_StageKKT", tol: float, max_iter: int, qp_tol: float,
                  qp_mode: str, qp_mu0: float | None = None, library_dir: str | None = None,
-                 ric_alg: int | None = None) -> None:
+                 ric_alg: int | None = None, time_limit: float | None = None,
+                 interrupt: threading.Event | None = None) -> None:
         if prob.idx_sigN.size or prob.idx_hN.size:
             raise ValueError("solver 'sqp_hpipm_direct' does not support terminal constraints (h_terminal)")
         self.tol, self.max_iter = tol, max_iter
+        self.time_limit, self.interrupt = time_limit, interrupt  # checked before each SQP iteration
         self.nw, self.ng = prob.nw, prob.ng
         self.jac_fg = _FunctionBuffer(stages.jac_fg_function())
         self.hess = _FunctionBuffer(stages.hessian_function(upper=False))
@@ -1818,8 +2062,9 @@ class _StructuredSQP:
         inf_lg, inf_ug = ~np.isfinite(lg_row), ~np.isfinite(ug_row)
         is_u = self.box_is_u
         status, success, iterations, qp_iterations, sigma = "unknown", False, 0, 0, 0.0
+        deadline = np.inf if self.time_limit is None else t_start + self.time_limit
         if not evaluate(w):
-            status = "Non_finite_at_initial_point"
+            status = NONFINITE_STATUS
         else:
             viol = infeasibility(w)
         blocks_key = None if self._blocks_key_of is None else self._blocks_key_of(p)
@@ -1831,6 +2076,12 @@ class _StructuredSQP:
                 break
             if iterations == self.max_iter:
                 status = "Maximum_Iterations_Exceeded"
+                break
+            if time.perf_counter() > deadline:
+                status = TIMEOUT_STATUS
+                break
+            if self.interrupt is not None and self.interrupt.is_set():
+                status = INTERRUPTED_STATUS
                 break
             t = time.perf_counter()
             if blocks_key is None or blocks_key != self._blocks_key:
@@ -2483,6 +2734,11 @@ def _cache_entry(fn: ca.Function, compiler: str) -> tuple[str, str]:
     gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     gen.add(fn)
     source = gen.dump()
+    return _library_path(fn.name(), source, compiler), source
+
+
+def _library_path(name: str, source: str, compiler: str) -> str:
+    """The path in cache_dir() of the library `name` compiled from C `source`."""
     if compiler not in _COMPILER_ID:
         try:
             version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
@@ -2491,7 +2747,7 @@ def _cache_entry(fn: ca.Function, compiler: str) -> tuple[str, str]:
         _COMPILER_ID[compiler] = os.path.realpath(compiler) + "\n" + (version.splitlines() or [""])[0]
     key = hashlib.sha256("\0".join([source, _COMPILER_ID[compiler], " ".join(JIT_FLAGS), ca.__version__,
                                     platform.machine()]).encode()).hexdigest()[:32]
-    return os.path.join(cache_dir(), f"{fn.name()}_{key}.so"), source
+    return os.path.join(cache_dir(), f"{name}_{key}.so")
 
 
 def _compiled_function(fn: ca.Function, compiler: str) -> ca.Function:
@@ -2502,7 +2758,6 @@ def _compiled_function(fn: ca.Function, compiler: str) -> ca.Function:
     concurrent processes never load a half-written file (at worst both compile it)."""
     name = fn.name()
     path, source = _cache_entry(fn, compiler)
-    folder = os.path.dirname(path)
     if os.path.exists(path):
         try:
             loaded = ca.external(name, path)
@@ -2511,6 +2766,15 @@ def _compiled_function(fn: ca.Function, compiler: str) -> ca.Function:
         except RuntimeError:  # unloadable (e.g. damaged) entry: compile it again
             if os.path.exists(path):
                 os.remove(path)
+    return ca.external(name, _compiled_library(name, source, compiler))
+
+
+def _compiled_library(name: str, source: str, compiler: str) -> str:
+    """The path of C `source` compiled to a shared library in cache_dir() (compiled if not there yet)."""
+    path = _library_path(name, source, compiler)
+    if os.path.exists(path):
+        return path
+    folder = os.path.dirname(path)
     os.makedirs(folder, exist_ok=True)
     t0 = time.perf_counter()
     fd, c_file = tempfile.mkstemp(suffix=".c", prefix="." + os.path.basename(path)[:-3] + "_", dir=folder)
@@ -2529,7 +2793,65 @@ def _compiled_function(fn: ca.Function, compiler: str) -> ca.Function:
                 os.remove(leftover)
     _COMPILE_STATS["compiled"] += 1
     _COMPILE_STATS["compile_seconds"] += time.perf_counter() - t0
-    return ca.external(name, path)
+    return path
+
+
+# The iteration callback that bounds sqp_hpipm's time: a CasADi external Function in C that asks
+# sqpmethod to stop (returns 1) once the calling thread's deadline has passed; MPC._solve_nlp sets
+# the deadline before each call through `mpc_deadline_set` (ctypes, ~1 us). A Python Callback
+# costs ~27 us per SQP iteration (measured), ~5 % of chain_mass's warm solves.
+_DEADLINE_SOURCE = r"""
+#include <time.h>
+typedef long long int casadi_int;
+static __thread double deadline = 1e300;
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
+void mpc_deadline_set(double seconds) { deadline = now() + seconds; }
+static const casadi_int s_x[3] = {NW, 1, 1}, s_g[3] = {NG, 1, 1}, s_p[3] = {NP, 1, 1}, s_1[3] = {1, 1, 1};
+int NAME(const double** arg, double** res, casadi_int* iw, double* w, int mem) {
+  if (res[0]) res[0][0] = now() > deadline ? 1.0 : 0.0;
+  return 0;
+}
+casadi_int NAME_n_in(void) { return 6; }
+casadi_int NAME_n_out(void) { return 1; }
+const casadi_int* NAME_sparsity_in(casadi_int i) {
+  switch (i) { case 0: case 3: return s_x; case 1: return s_1; case 2: case 4: return s_g; case 5: return s_p; }
+  return 0;
+}
+const casadi_int* NAME_sparsity_out(casadi_int i) { return i == 0 ? s_1 : 0; }
+int NAME_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casadi_int* sz_w) {
+  if (sz_arg) *sz_arg = 6; if (sz_res) *sz_res = 1; if (sz_iw) *sz_iw = 0; if (sz_w) *sz_w = 0;
+  return 0;
+}
+"""
+_DEADLINE_FUNCTIONS: dict[tuple, tuple] = {}  # (nw, ng, np) -> (Function, its library's mpc_deadline_set)
+
+
+def _deadline_callback(nw: int, ng: int, n_p: int) -> tuple[ca.Function, Any] | None:
+    """(sqpmethod's iteration_callback for a problem of nw variables, ng rows and n_p parameters,
+    the function of its library that sets the calling thread's deadline [s from now]), compiled
+    and cached like the per-stage Functions; None (sqp_hpipm then ends by its iteration limits
+    alone, and an overrun is reported after the call) without a C compiler."""
+    key = (nw, ng, n_p)
+    if key in _DEADLINE_FUNCTIONS:
+        return _DEADLINE_FUNCTIONS[key]
+    compiler = c_compiler()
+    if compiler is None:
+        _warn_no_compiler()
+        return None
+    name = f"mpc_deadline_{nw}_{ng}_{n_p}"
+    source = (_DEADLINE_SOURCE.replace("NAME", name).replace("NW", str(nw)).replace("NG", str(ng))
+              .replace("NP", str(n_p)))
+    try:
+        path = _compiled_library(name, source, compiler)
+        fn = ca.external(name, path)
+        setter = ctypes.CDLL(path).mpc_deadline_set  # the library CasADi loaded: one deadline per thread
+        setter.argtypes, setter.restype = [ctypes.c_double], None
+    except Exception as err:  # noqa: BLE001 (compiler error, unwritable cache)
+        warnings.warn(f"compiling sqp_hpipm's deadline callback failed ({str(err).splitlines()[0][:200]}); "
+                      "its solves end by their iteration limits alone")
+        return None
+    _DEADLINE_FUNCTIONS[key] = (fn, setter)
+    return _DEADLINE_FUNCTIONS[key]
 
 
 def _stage_function(name: str, inputs: list, outputs: list, jit: bool) -> ca.Function:

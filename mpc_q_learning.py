@@ -101,7 +101,6 @@ import csv
 import random
 import re
 import shutil
-import signal
 import sys
 import time
 from collections import deque
@@ -115,8 +114,9 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import envs
-from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
-from mpc_core import MPC, Q_FROM_V, SOLVERS, Solution
+from checkpointing import (load_saved, pack_solutions, release_signals, rng_states, set_rng_states, stop_on_signals,
+                           unpack_solutions)
+from mpc_core import DEFAULT_TIME_LIMIT, MPC, Q_FROM_V, SOLVERS, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
@@ -143,6 +143,8 @@ class Args:
     solver: Literal[SOLVERS] | None = None
     """NLP solver of the MPC (None: the task's RL_DEFAULTS.q_learning.solver, else ipopt;
     linear_system: sqp_hpipm, its MPC being a QP)"""
+    mpc_time_limit: float = DEFAULT_TIME_LIMIT
+    """wall-time limit of each MPC solver call [s]; a solve that reaches it fails (logged as mpc/timeouts)"""
     learn: tuple[str, ...] | None = None
     """learnable θ blocks passed to the env's make_mpc (None: the task's RL_DEFAULTS.q_learning.learn)"""
     gamma: float = 0.9
@@ -457,6 +459,7 @@ def validate(args: Args) -> None:
     checks = [
         ("--seed", args.seed >= 0, "≥ 0"),
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
+        ("--mpc-time-limit", 0 < args.mpc_time_limit < float("inf"), "> 0 and finite"),
         ("--gamma", 0 < args.gamma <= 1, "in (0, 1]"),
         ("--total-episodes", args.total_episodes >= 0, "≥ 0"),
         ("--episode-length", args.episode_length is None or args.episode_length >= 1, "≥ 1"),
@@ -512,7 +515,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     except ValueError as e:  # a task option that the env rejects
         raise SystemExit(f"error: --env-kwargs: {e}") from None
     try:
-        mpc = envs.make_mpc(args.env, N=horizon, solver=solver, learn=learn, gamma=args.gamma, **mpc_kwargs)
+        mpc = envs.make_mpc(args.env, N=horizon, solver=solver, learn=learn, gamma=args.gamma,
+                            time_limit=args.mpc_time_limit, **mpc_kwargs)
     except ValueError as e:  # --learn names that the env's MPC does not have
         raise SystemExit(f"error: --learn: {e}") from None
     if checkpoint is not None:
@@ -561,6 +565,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         training_rows, episode_costs, episode_violations = state["training_rows"], state["episode_costs"], state["episode_violations"]
         total_failures, total_skipped, total_clipped = state["totals"]
         mpc.degenerate_gradients = state["degenerate_gradients"]
+        mpc.solve_timeouts, mpc.solve_nonfinite = state.get("solve_timeouts", 0), state.get("solve_nonfinite", 0)
         for key, value in state["timer"].items():
             setattr(timer, key, value)
         unpack_buffer(state["buffer"], buffer)
@@ -580,7 +585,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             "episode": episodes_done, "global_step": global_step, "training_rows": training_rows,
             "episode_costs": episode_costs, "episode_violations": episode_violations,
             "totals": [total_failures, total_skipped, total_clipped], "degenerate_gradients": mpc.degenerate_gradients,
-            "timer": timer_totals, "buffer": pack_buffer(buffer),
+            "solve_timeouts": mpc.solve_timeouts, "solve_nonfinite": mpc.solve_nonfinite, "timer": timer_totals, "buffer": pack_buffer(buffer),
             "sol_v_start": pack_solutions([sol_v_start]), "env_rng": env.unwrapped.np_random.bit_generator.state,
             "rng": rng_states(rng, env), "wall_time": time.time() - start_time,
         }
@@ -589,7 +594,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         os.replace(checkpoint_path + ".tmp", checkpoint_path)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.cleanrl_model")
-    stop, episodes_done = stop_on_signals(), start_episode
+    # SIGINT/SIGTERM: a step still running INTERRUPT_AFTER_S later has its solves interrupted (a hung solve)
+    stop, episodes_done = stop_on_signals(mpc.interrupt), start_episode
     for episode in tqdm(range(start_episode, n_episodes), desc="episodes", disable=not args.progress_bar,
                         initial=start_episode, total=n_episodes):
         episode_start = time.perf_counter()
@@ -688,6 +694,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         writer.add_scalar("mpc/solve_time", float(np.mean(timer.solve_times[episode_solves])), global_step)
         writer.add_scalar("mpc/iterations", float(np.mean(timer.iterations[episode_solves])), global_step)
         writer.add_scalar("mpc/failures", n_failures, global_step)
+        writer.add_scalar("mpc/timeouts", mpc.solve_timeouts, global_step)  # (within the failures, since the start)
+        writer.add_scalar("mpc/nonfinite", mpc.solve_nonfinite, global_step)
         writer.add_scalar("mpc/degenerate_gradients", mpc.degenerate_gradients, global_step)
         writer.add_scalar("mpc/skipped_updates", n_skipped, global_step)
         writer.add_scalar("mpc/sensitivity_time", (timer.gradient - gradients_before) / max(len(rows), 1), global_step)
@@ -703,8 +711,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         save_checkpoint(episodes_done)
         if stop.is_set() or episodes_done == stop_after:  # SIGINT/SIGTERM (or the test hook)
             break
-    for sig, handler in getattr(stop, "previous", {}).items():
-        signal.signal(sig, handler)
+    release_signals(stop)
     interrupted = episodes_done < n_episodes
 
     write_csv(os.path.join(run_dir, "training.csv"), ["episode", *mpc.theta_names, "cost", "violations"], training_rows)
@@ -739,7 +746,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     summary = {
         "run_dir": run_dir, "episode_costs": episode_costs, "episode_violations": episode_violations,
         "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "failures": total_failures,
-        "degenerate_gradients": mpc.degenerate_gradients,
+        "timeouts": mpc.solve_timeouts, "nonfinite": mpc.solve_nonfinite, "degenerate_gradients": mpc.degenerate_gradients,
         "skipped_updates": total_skipped, "clipped_updates": total_clipped,
         "wall_time": time.time() - start_time, "n_steps": n_steps,
         "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
@@ -759,7 +766,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     elif args.final_eval:
         costs_note += f", final evaluation {episode_costs[-1]:.3f}"
     print(f"{costs_note} | violations per episode "
-          f"{episode_violations} | failed solves {total_failures}, degenerate gradients {mpc.degenerate_gradients}, "
+          f"{episode_violations} | failed solves {total_failures} (timed out {mpc.solve_timeouts}, "
+          f"non-finite {mpc.solve_nonfinite}), degenerate gradients {mpc.degenerate_gradients}, "
           f"skipped updates {total_skipped}, "
           f"clipped updates {total_clipped} | "
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "

@@ -27,7 +27,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import random
-import signal
 import sys
 import time
 from collections import defaultdict
@@ -42,8 +41,9 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 
 import envs
-from checkpointing import load_saved, pack_solutions, rng_states, set_rng_states, stop_on_signals, unpack_solutions
-from mpc_core import MPCLayer
+from checkpointing import (load_saved, pack_solutions, release_signals, rng_states, set_rng_states, stop_on_signals,
+                           unpack_solutions)
+from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -96,6 +96,8 @@ class Args:
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
     """NLP iteration limit of the MPC"""
+    mpc_time_limit: float = DEFAULT_TIME_LIMIT
+    """wall-time limit of each MPC solver call [s]; a solve that reaches it fails (logged as mpc/timeouts)"""
     workers: int | None = None
     """threads for the MPC batch solves (MPCLayer workers; None: one per CPU this
     process may use)"""
@@ -171,7 +173,8 @@ def make_mpc(args: Args):
     if args.solver is not None:
         mpc_kwargs["solver"] = args.solver
     return envs.make_mpc(args.env, N=args.horizon, learn=args.learn,
-                         tol=args.mpc_tol, max_iter=args.mpc_max_iter, **mpc_kwargs)
+                         tol=args.mpc_tol, max_iter=args.mpc_max_iter,
+                         time_limit=args.mpc_time_limit, **mpc_kwargs)
 
 
 # ALGO LOGIC: initialize agent here:
@@ -421,6 +424,7 @@ def validate(args: Args):
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
         ("--mpc-tol", args.mpc_tol > 0, "> 0"),
         ("--mpc-max-iter", args.mpc_max_iter >= 1, "≥ 1"),
+        ("--mpc-time-limit", 0 < args.mpc_time_limit < float("inf"), "> 0 and finite"),
         ("--workers", args.workers is None or args.workers >= 1, "≥ 1"),
         ("--num-envs", args.num_envs >= 1, "≥ 1"),
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
@@ -539,6 +543,7 @@ def main(args: Args, stop_after: int | None = None):
             "warm_starts": pack_solutions(warm_starts), "pending": [None if p is None else
             {"transition": [torch.as_tensor(np.asarray(x)) for x in p[:5]], "sol": pack_solutions([p[5]])} for p in pending],
             "timers": dict(timers), "solves": solves, "failures": failures, "degenerate": degenerate,
+            "solve_timeouts": mpc.solve_timeouts if is_mpc else 0, "solve_nonfinite": mpc.solve_nonfinite if is_mpc else 0,
             "degenerate_interval": degenerate_interval, "policy_gradients": policy_gradients,
             "evaluations": evaluations, "episode_returns": episode_returns, "episodic_return": episodic_return.tolist(),
             "episodic_length": episodic_length.tolist(), "actor_loss": actor_loss.item(), "wall_time": time.time() - start_time,
@@ -577,6 +582,8 @@ def main(args: Args, stop_after: int | None = None):
                    for p in state["pending"]]
         timers.update(state["timers"])
         solves, failures, degenerate = state["solves"], state["failures"], state["degenerate"]
+        if is_mpc:  # (checkpoints from before the time limit have no counts)
+            mpc.solve_timeouts, mpc.solve_nonfinite = state.get("solve_timeouts", 0), state.get("solve_nonfinite", 0)
         degenerate_interval, policy_gradients = state["degenerate_interval"], state["policy_gradients"]
         evaluations = [tuple(e) for e in state["evaluations"]]
         episode_returns = state["episode_returns"]
@@ -591,7 +598,8 @@ def main(args: Args, stop_after: int | None = None):
     # the checkpoint (θ, networks; --eval-model reads it) and evaluations.csv are rewritten at every
     # evaluation, and on SIGINT/SIGTERM the loop stops: an interrupted run keeps its results so far
     checkpoint_path, evaluations_path = f"{run_dir}/checkpoint.cleanrl_model", f"{run_dir}/evaluations.csv"
-    stop, global_step = stop_on_signals(), start_step
+    # SIGINT/SIGTERM: a step still running INTERRUPT_AFTER_S later has its solves interrupted (a hung solve)
+    stop, global_step = stop_on_signals(mpc.interrupt if is_mpc else None), start_step
     progress = PhaseProgress(run_name, training_phases(args.total_timesteps, args.learning_starts, actor_starts, is_mpc))
     progress.set_postfix(eval=f"{eval_return:.4g}")
     midpoint = (action_low + action_high) / 2.0  # the action of the envs that reset (ignored)
@@ -757,6 +765,8 @@ def main(args: Args, stop_after: int | None = None):
                     writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                     if is_mpc:
                         writer.add_scalar("mpc/failures", failures, global_step)
+                        writer.add_scalar("mpc/timeouts", mpc.solve_timeouts, global_step)  # (within the failures)
+                        writer.add_scalar("mpc/nonfinite", mpc.solve_nonfinite, global_step)
                         # degenerate policy gradients (singular/ill-conditioned KKT) since the last log
                         writer.add_scalar("mpc/degenerate_gradients", degenerate_interval, global_step)
                         degenerate_interval = 0
@@ -769,7 +779,7 @@ def main(args: Args, stop_after: int | None = None):
             global_step += 1
             progress.update(global_step - 1)
 
-        if evaluate_now:
+        if evaluate_now and not (is_mpc and mpc.interrupted):  # (an interrupted MPC fails every solve)
             t0 = time.perf_counter()
             eval_return, eval_violation = evaluate(actor, eval_env, args)
             timers["evaluation"] += time.perf_counter() - t0
@@ -783,8 +793,7 @@ def main(args: Args, stop_after: int | None = None):
             break
     steps_done = global_step
     progress.close()
-    for sig, handler in getattr(stop, "previous", {}).items():
-        signal.signal(sig, handler)
+    release_signals(stop)
     interrupted = steps_done < args.total_timesteps
 
     wall_time = time.time() - start_time
@@ -813,7 +822,8 @@ def main(args: Args, stop_after: int | None = None):
     print(
         f"{run_name}: eval return {eval_return:.4f} (untrained {untrained_eval_return:.4f}), "
         f"constraint violation {eval_violation:.4g} (untrained {untrained_eval_violation:.4g}), "
-        f"MPC failures {failures}/{solves} ({100 * failures / max(solves, 1):.2f} %), "
+        f"MPC failures {failures}/{solves} ({100 * failures / max(solves, 1):.2f} %; "
+        f"timed out {mpc.solve_timeouts if is_mpc else 0}, non-finite {mpc.solve_nonfinite if is_mpc else 0}), "
         f"degenerate policy gradients {degenerate}/{policy_gradients}, wall time {wall_time:.0f} s; "
         f"ms per step: {split}"
     )
@@ -823,6 +833,7 @@ def main(args: Args, stop_after: int | None = None):
         "run_name": run_name, "eval_return": eval_return, "eval_violation": eval_violation,
         "untrained_eval_return": untrained_eval_return, "untrained_eval_violation": untrained_eval_violation,
         "episode_returns": episode_returns, "failures": failures, "solves": solves, "wall_time": wall_time,
+        "timeouts": mpc.solve_timeouts if is_mpc else 0, "nonfinite": mpc.solve_nonfinite if is_mpc else 0,
         "degenerate_gradients": degenerate, "policy_gradients": policy_gradients,
         "ms_per_step": per_step_ms, "phase_seconds": dict(progress.seconds), "phase_steps": dict(progress.steps),
         "buffer_bytes_per_transition": rb.nbytes_per_transition(), "theta": theta_by_name(actor),

@@ -108,7 +108,7 @@ def mpc_inputs(name: str, obs: np.ndarray, horizon: int) -> tuple[np.ndarray, np
 
 
 # options that the scripts set themselves, with their own flags
-SCRIPT_OPTIONS = ("N", "solver", "learn", "tol", "max_iter", "gamma", "theta0")
+SCRIPT_OPTIONS = ("N", "solver", "learn", "tol", "max_iter", "gamma", "theta0", "time_limit")
 
 
 def _named_parameters(function: Callable) -> set[str]:

@@ -73,13 +73,23 @@ DISTURBANCE_STD_K = 0.3  # std of its innovations [K] (stationary std ≈ 0.96 K
 INITIAL_C_RANGE = (0.3, 0.7)  # C_A at reset ~ U(range) [mol/L]
 INITIAL_T_RANGE = (336.0, 352.0)  # T at reset ~ U(range) [K]
 NX, NU = 2, 1
+# The MPC's Arrhenius term sees T clipped to this range [K] (the true system does not): an iterate or
+# trial point of a solver at T ≤ 0 or far above the operating range would overflow exp(−(E/R)/T) or
+# drive the RK4 substeps unstable (the rate is 63 1/min at 420 K, k·h = 1.6 < 2.8, RK4's limit; 250
+# 1/min at 450 K). The episodes stay within 330-360 K, and the MPC's predictions within it too
+# (tests/test_cstr.py), where the clip is inactive and leaves the optimum unchanged.
+ARRHENIUS_T_RANGE_K = (200.0, 420.0)
 
 
 def cstr_ode(x: Any, u: Any, t_feed: Any, kinetics: dict) -> Any:
-    """dx/dt [mol/(L·min), K/min] of the CSTR (numpy or CasADi), x = [C_A, T], u = [T_c]."""
+    """dx/dt [mol/(L·min), K/min] of the CSTR (numpy or CasADi), x = [C_A, T], u = [T_c]; the
+    CasADi form (the MPC's) clips T in the Arrhenius term to ARRHENIUS_T_RANGE_K."""
     c, t = x[0], x[1]
-    exp = ca.exp if isinstance(x, (ca.SX, ca.MX)) else np.exp
-    rate = K0_PER_MIN * exp(-kinetics["E_R"] / t) * c  # [mol/(L·min)]
+    if isinstance(x, (ca.SX, ca.MX)):  # the MPC's model: a safe exponent (ARRHENIUS_T_RANGE_K)
+        rate = K0_PER_MIN * ca.exp(-kinetics["E_R"] / ca.fmin(ca.fmax(t, ARRHENIUS_T_RANGE_K[0]),
+                                                                 ARRHENIUS_T_RANGE_K[1])) * c
+    else:
+        rate = K0_PER_MIN * np.exp(-kinetics["E_R"] / t) * c  # [mol/(L·min)]
     dilution = FLOW_L_PER_MIN / VOLUME_L  # [1/min]
     dc = dilution * (C_FEED_MOL_PER_L - c) - rate
     dt = (dilution * (t_feed - t) + kinetics["heat_of_reaction"] / (DENSITY_G_PER_L * HEAT_CAPACITY_J_PER_G_K) * rate

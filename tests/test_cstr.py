@@ -115,3 +115,31 @@ def test_sensitivities_match_finite_differences(case):
     errors = (rel_err(mpc.policy_jacobian(sol), fd_policy), rel_err(mpc.value_gradient(sol)[None], fd_value),
               rel_err(mpc.policy_state_jacobian(sol), fd_state))
     assert max(errors) < MAX_REL_ERR, errors
+
+
+def test_safe_arrhenius_term_is_inactive_where_the_mpc_operates():
+    """The MPC's model clips T in exp(−(E/R)/T) to ARRHENIUS_T_RANGE_K: inside that range it equals
+    the true system's formula (numpy, no clip), outside it stays finite; along closed-loop episodes
+    every predicted temperature lies inside, so the clip leaves those optima unchanged."""
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    ode = ca.Function("ode", [x, u], [cstr.cstr_ode(x, u, cstr.T_FEED_K, cstr.NOMINAL_KINETICS)])
+    lo, hi = cstr.ARRHENIUS_T_RANGE_K
+    for t in np.linspace(lo, hi, 7):
+        state = np.array([0.5, t])
+        np.testing.assert_allclose(np.ravel(ode(state, [300.0])),
+                                   cstr.cstr_ode(state, np.array([300.0]), cstr.T_FEED_K, cstr.NOMINAL_KINETICS),
+                                   rtol=1e-13)
+    for t in (-50.0, 0.0, 1e-9, 1e4):  # overflow or division by zero without the clip
+        assert np.isfinite(np.ravel(ode([0.5, t], [300.0]))).all()
+    mpc = cstr.make_mpc()
+    previous = None
+    for seed in (1, 2):
+        obs, _ = (env := envs.make_env("cstr")).reset(seed=seed)
+        for _ in range(cstr.N_STEPS):
+            sol = mpc.solve(obs, warm_start=None if previous is None else mpc.shift(previous))
+            assert sol.success
+            assert lo + 100 < sol.x[:, 1].min() and sol.x[:, 1].max() < hi - 40, sol.x[:, 1]
+            previous = sol
+            obs, *_ = env.step(sol.u0)
