@@ -61,7 +61,8 @@ class Args:
     save_model: bool = False
     """whether to save θ (by name) and the network weights into `runs/{run_name}`"""
     eval_model: str | None = None
-    """path of a saved model: evaluate it (deterministic episodes) instead of training"""
+    """path of a saved model: evaluate it (deterministic episodes) instead of training; a run writes
+    runs/<run>/checkpoint.cleanrl_model (its final θ) and best_model.cleanrl_model (its best evaluated θ)"""
     resume: str | None = None
     """folder of an interrupted run (runs/<run>): continue it from its checkpoint to its
     total_timesteps with its saved arguments (the other options are ignored)"""
@@ -504,6 +505,7 @@ def main(args: Args, stop_after: int | None = None):
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}" if checkpoint is None else args.resume
     run_name, start_step = os.path.basename(run_dir), 0 if checkpoint is None else checkpoint["step"]
+    best_model_path = f"{run_dir}/best_model.cleanrl_model"  # θ and networks of the best evaluation (--eval-model reads it)
     # a resumed run appends to the run's TensorBoard events; those of steps ≥ start_step are dropped
     writer = SummaryWriter(run_dir, purge_step=start_step if checkpoint is not None else None)
     if checkpoint is None:
@@ -552,6 +554,7 @@ def main(args: Args, stop_after: int | None = None):
     if checkpoint is None:
         eval_return, eval_violation = evaluate(actor, eval_env, args)
         evaluations = [(0, eval_return, eval_violation)]  # (env steps, return, violation): the learning curve
+        save_model(best_model_path, args, actor, step=0, qf1=qf1, qf2=qf2)  # the best so far
         writer.add_scalar("eval/episodic_return", eval_return, 0)
         writer.add_scalar("eval/constraint_violation", eval_violation, 0)
         start_time = time.time()
@@ -787,6 +790,8 @@ def main(args: Args, stop_after: int | None = None):
             writer.add_scalar("eval/constraint_violation", eval_violation, global_step)
             evaluations.append((global_step, eval_return, eval_violation))
             save_model(checkpoint_path, args, actor, step=global_step, resume=training_state(), qf1=qf1, qf2=qf2)
+            if eval_return > max(e[1] for e in evaluations[:-1]):  # the best evaluated θ so far (SB3's EvalCallback)
+                save_model(best_model_path, args, actor, step=global_step, qf1=qf1, qf2=qf2)
             write_evaluations(evaluations_path, evaluations)
             progress.set_postfix(eval=f"{eval_return:.4g}")
         if stop.is_set() or (stop_after is not None and global_step >= stop_after):  # SIGINT/SIGTERM (or the test hook)
@@ -799,6 +804,8 @@ def main(args: Args, stop_after: int | None = None):
     wall_time = time.time() - start_time
     outputs = {"run folder (TensorBoard events)": run_dir}  # everything this run wrote
     outputs["checkpoint (θ, networks)"] = checkpoint_path
+    if os.path.exists(best_model_path):
+        outputs[f"best model (step {max(evaluations, key=lambda e: e[1])[0]})"] = best_model_path
     save_model(checkpoint_path, args, actor, step=steps_done, resume=training_state(), qf1=qf1, qf2=qf2)
     train_envs.close()
     if args.save_model:

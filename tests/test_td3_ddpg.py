@@ -24,7 +24,8 @@ from mpc_core import MPCLayer
 # tiny runs: ~150 steps, one evaluation episode, short horizon
 TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
             eval_frequency=100, policy_frequency=2)
-MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients", "mpc/sensitivity_time")
+MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients", "mpc/sensitivity_time",
+            "mpc/timeouts", "mpc/nonfinite")
 CLEANRL_KEYS = ("charts/episodic_return", "charts/SPS", "losses/qf1_loss", "losses/actor_loss", "eval/episodic_return")
 
 
@@ -60,12 +61,19 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, 
 
     # the saved model evaluates (same deterministic episodes) to the same return
     # (and so does the checkpoint that every run writes; it holds the same θ and networks)
+    (best_key,) = [key for key in result["outputs"] if key.startswith("best model")]
     assert sorted(glob.glob(f"runs/{result['run_name']}/*.cleanrl_model")) == sorted(
-        [result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"]])
+        [result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"], result["outputs"][best_key]])
     for path in (result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"]):
         loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
         assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
         assert loaded["theta"] == pytest.approx(result["theta"])
+    # best_model holds the θ of the best evaluation (steps 0, 100, 160 here), which it evaluates to again
+    best_step, best_return, _ = max(result["evaluations"], key=lambda e: e[1])
+    assert best_key == f"best model (step {best_step})"
+    best = script.main(script.Args(eval_model=result["outputs"][best_key], eval_episodes=1))
+    assert best["eval_return"] == pytest.approx(best_return, rel=1e-6)
+    assert torch.load(result["outputs"][best_key], weights_only=True)["step"] == best_step
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
