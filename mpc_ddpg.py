@@ -108,6 +108,8 @@ class Args:
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
     """the learning rate of the MPC actor's raw θ (None: the task's RL_DEFAULTS.theta_lr)"""
+    theta_lr_decay: bool = False
+    """decay the MPC actor's learning rate linearly from --theta-lr at actor_starts to 0 at total_timesteps"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float | None = None
@@ -705,6 +707,9 @@ def main(args: Args, stop_after: int | None = None):
                         actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), valid)
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
+                        if is_mpc and args.theta_lr_decay:
+                            remaining = 1.0 - (global_step - actor_starts) / max(args.total_timesteps - actor_starts, 1)
+                            actor_optimizer.param_groups[0]["lr"] = args.theta_lr * max(remaining, 0.0)
                         actor_optimizer.step()
                         if is_mpc:
                             actor.project()

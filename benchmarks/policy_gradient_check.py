@@ -71,6 +71,9 @@ class Args:
     """--theta-lr of the runs (None: the task's default)"""
     extra: tuple[str, ...] = ()
     """more mpc_td3.py options key=value for the runs (e.g. theta_trust_region=0.01)"""
+    from_run: str | None = None
+    """a run folder whose kept checkpoints (checkpoint_<step>.cleanrl_model, from an earlier run of
+    this script) are checked instead of training anew (one task)"""
     out: str = "benchmarks/results/policy_gradient_check.csv"
     """CSV output (and the PNG beside it)"""
 
@@ -156,7 +159,7 @@ def check(task: str, step: int, path: str, theta_lr: float) -> dict:
     else:
         (beta1, beta2), t = group["betas"], float(moments["step"])
         m_hat, v_hat = moments["exp_avg"] / (1 - beta1 ** t), moments["exp_avg_sq"] / (1 - beta2 ** t)
-        d_adam = m_hat / (v_hat.sqrt() + group["eps"])  # −(the step) / lr: the ascent direction of Q1
+        d_adam = -m_hat / (v_hat.sqrt() + group["eps"])  # the step / lr (m: the averaged gradients of −Q1)
 
     raw = actor.theta_raw.detach().numpy().copy()
     positive = actor.positive.numpy()
@@ -170,7 +173,7 @@ def check(task: str, step: int, path: str, theta_lr: float) -> dict:
     g_fd = np.array([(values[1 + 2 * i] - values[2 + 2 * i]) / (2 * h[i]) for i in range(raw.size)])
 
     j0, samples = episodes(actor, env, range(FD_SEED, FD_SEED + EVAL_EPISODES), run_args.gamma, run_args.reward_scale)
-    obs = torch.as_tensor(np.stack([o for o, _ in samples]))
+    obs = torch.as_tensor(np.stack([o for o, _ in samples]), dtype=torch.float32)
     to_go = np.array([g for _, g in samples])
     with torch.no_grad():
         q = qf1(obs, actor(obs)).view(-1).double().numpy()
@@ -223,7 +226,11 @@ def main(args: Args) -> list[dict]:
     for task in args.tasks:
         workdir = tempfile.mkdtemp(prefix=f"pgcheck_{task}_")
         theta_lr = args.theta_lr or mpc_td3.with_task_defaults(mpc_td3.Args(env=task)).theta_lr
-        for step, path in train_with_checkpoints(task, args, workdir):
+        if args.from_run:
+            kept = sorted((int(Path(p).stem.split("_")[1]), str(p)) for p in Path(args.from_run).glob("checkpoint_*.cleanrl_model"))
+        else:
+            kept = train_with_checkpoints(task, args, workdir)
+        for step, path in kept:
             row = check(task, step, path, theta_lr)
             print(" | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
             rows.append(row)

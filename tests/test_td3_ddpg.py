@@ -269,3 +269,15 @@ def test_interrupted_run_keeps_its_checkpoint_and_results(script, sig, tmp_path)
     assert curve[0, 0] == 0 and curve.shape[0] >= 2 and curve[-1, 0] <= checkpoint["step"]
     evaluated = script.main(script.Args(eval_model=os.path.join(run_dir, "checkpoint.cleanrl_model"), eval_episodes=1))
     assert evaluated["theta"] == pytest.approx(checkpoint["theta"]) and np.isfinite(evaluated["eval_return"])
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_theta_lr_decay_reaches_zero_at_the_budget(script, tmp_path, monkeypatch):
+    """--theta-lr-decay: the MPC actor's learning rate falls linearly from --theta-lr at actor_starts
+    to 0 at total_timesteps (last update at step 158 of 160, actor_starts 100: 1/30 of it is left)."""
+    monkeypatch.chdir(tmp_path)
+    decayed = script.main(script.Args(env="linear_system", seed=3, theta_lr=1e-3, theta_lr_decay=True, **TINY))
+    saved = torch.load(decayed["outputs"]["checkpoint (θ, networks)"], weights_only=True)
+    lr = saved["resume"]["optimizers"]["actor_optimizer"]["param_groups"][0]["lr"]
+    assert lr == pytest.approx(1e-3 * (1 - 58 / 60), rel=1e-12)
+    assert max(abs(decayed["theta"][n] - decayed["theta_initial"][n]) for n in decayed["theta"]) > 0  # θ moved
