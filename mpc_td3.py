@@ -116,8 +116,11 @@ class Args:
     """the learning rate of the critics' optimizer (and of the MLP actor)"""
     theta_lr: float | None = None
     """the learning rate of the MPC actor's raw θ (None: the task's RL_DEFAULTS.theta_lr)"""
-    theta_lr_decay: bool = False
-    """decay the MPC actor's learning rate linearly from --theta-lr at actor_starts to 0 at total_timesteps"""
+    theta_lr_decay: bool | None = None
+    """decay the MPC actor's learning rate linearly from --theta-lr at actor_starts to 0 at total_timesteps
+    (None: the task's RL_DEFAULTS.theta_lr_decay). The critic's policy gradient turns against the
+    evaluation return after the first few hundred actor updates (benchmarks/policy_gradient_check.py);
+    measured on linear_system, seeds 1-3: final evaluation -8.7, -9.0, -8.0 with it, -21.6, -15.0, -13.1 without"""
     buffer_size: int = int(1e6)
     """the replay memory buffer size"""
     gamma: float | None = None
@@ -162,7 +165,8 @@ def with_task_defaults(args: Args) -> Args:
     """args with each option left at None set to the task's default (envs.rl_defaults)."""
     task = envs.rl_defaults(args.env)
     defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
-                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma}
+                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
+                "theta_lr_decay": task.theta_lr_decay}
     return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
 
 

@@ -69,6 +69,7 @@ class TaskDefaults:
     # discount per env step of the TD3/DDPG critic targets: the critic sees about 1/(1 − γ) steps
     # ahead, which must cover the time the task's consequences take to show (--gamma)
     gamma: float = 0.9
+    theta_lr_decay: bool = False  # decay the θ learning rate linearly to 0 at the budget (--theta-lr-decay)
     positive: tuple[str, ...] = ()  # θ groups kept positive, θ = exp(raw) or raw² (the rest: θ = raw)
     theta_bounds: tuple[str, ...] = ()  # box bounds 'name=lo,hi' on θ (--theta-bounds)
     solver: str | None = None  # NLP solver (None: make_mpc's default)

@@ -160,7 +160,12 @@ def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("q_diag
 RL_DEFAULTS = TaskDefaults(
     learn=("q_diag", "r", "m", "l"),
     positive=tuple(THETA_INITIAL),  # weights, pole mass and length
-    theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
+    # relative steps of 0.01 % on the exp-parameterized θ, decaying to 0 (the critic's policy gradient turns
+    # against the return after ~500 actor updates, benchmarks/policy_gradient_check.py). mpc_td3.py seed 1,
+    # final evaluation (untrained −19.02): −18.13, every evaluation better than the last (1e-3 constant,
+    # seeds 1-3: −21.2, −17.73, −22.77). One seed.
+    theta_lr=1e-4,
+    theta_lr_decay=True,
     total_timesteps=3000,  # 30 episodes
     # 1 s of prediction swings up as well as 2 s at 60 % of the time (seeds 1-5: return −18.80 ± 0.31
     # vs −18.99 ± 0.35, 0.72 vs 1.25 s per episode; benchmarks/cartpole_untrained.py --horizon 20 / 40)

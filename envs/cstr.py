@@ -218,7 +218,12 @@ def make_mpc(N: int = 20, solver: str = "fatrop",
 RL_DEFAULTS = TaskDefaults(
     learn=("q", "r", "E_R", "heat_of_reaction", "backoff"),
     positive=("q", "r", "terminal_scale", "E_R", "heat_of_reaction"),  # weights, E/R, −ΔH (not the backoff)
-    theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
+    # relative steps of 0.01 % on the exp-parameterized θ, decaying to 0 (the critic's policy gradient turns
+    # against the return after ~500 actor updates, benchmarks/policy_gradient_check.py). mpc_td3.py seed 23,
+    # evaluations (untrained −148.8) −6.17, −10.18, −9.87 at 2000/2500/3000, 26 failed solves of 74966; with
+    # 1e-3 constant E/R drifted 3.7 % in 400 updates, the solves slowed 15x and the evaluation at 2000 was −299.
+    theta_lr=1e-4,
+    theta_lr_decay=True,
     total_timesteps=3000,  # 30 episodes
     horizon=20,
     q_learning=QLearningDefaults(horizon=20, learning_rate=1e-5, learn=("E_R", "heat_of_reaction")),

@@ -248,7 +248,12 @@ def make_mpc(N: int = FORECAST_HORIZON, solver: str = "sqp_hpipm",
 RL_DEFAULTS = TaskDefaults(
     learn=tuple(THETA_INITIAL),  # R, C, backoff, comfort_weight
     positive=(*TRUE_RC, "comfort_weight"),
-    theta_lr=1e-3,  # relative steps of 0.1 % on R, C and the weight; 1e-3 K on the backoff
+    # relative steps of 0.01 % on R, C and the weight, 1e-4 K on the backoff, decaying to 0: the critic's
+    # policy gradient turns against the return after ~500 actor updates (benchmarks/policy_gradient_check.py).
+    # mpc_td3.py seed 1, final evaluation (untrained −12.56, thermostat −14.57): −12.39, no comfort violation,
+    # every evaluation better than the last (1e-3 constant: −32.75; 1e-3 decaying: −17.01). One seed each.
+    theta_lr=1e-4,
+    theta_lr_decay=True,
     total_timesteps=3000,  # 10 episodes of N_DAYS days
     horizon=FORECAST_HORIZON,
     # a critic that sees ~100 steps (25 h, the daily price and weather cycle) ahead instead of

@@ -157,6 +157,10 @@ RL_DEFAULTS = TaskDefaults(
     learn=("V0", "b", "f", "A", "B"),
     # θ is signed and unscaled on an open-loop unstable plant: small steps
     theta_lr=1e-4,
+    # the critic's policy gradient turns against the return once the MPC has improved (step ~2000;
+    # benchmarks/policy_gradient_check.py): a decaying step keeps the gain. mpc_td3.py, seeds 1-3,
+    # final evaluation: -8.7, -9.0, -8.0 with the decay, -21.6, -15.0, -13.1 without (untrained -74.4)
+    theta_lr_decay=True,
     total_timesteps=3000,
     horizon=10,
     q_learning=QLearningDefaults(

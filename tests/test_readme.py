@@ -31,13 +31,13 @@ def test_readme_quotes_the_scripts_defaults():
     text = " ".join(README.split())
     import envs
 
-    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\d.]+) \| ([\w ]+) \| ([\de.-]+) \| ([\w –]+) \|$",
+    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\d.]+) \| ([\w ]+) \| ([\de.-]+) \| (yes|no) \| ([\w –]+) \|$",
                       README, re.M)
     assert sorted(row[0] for row in rows) == sorted(envs.TASKS), "the README's table of the tasks' RL defaults"
-    for task, horizon, solver, steps, gamma, learn, theta_lr, positive in rows:
+    for task, horizon, solver, steps, gamma, learn, theta_lr, decay, positive in rows:
         defaults = envs.rl_defaults(task)
-        assert (defaults.horizon, defaults.total_timesteps, defaults.gamma, defaults.theta_lr) == \
-            (int(horizon), int(steps), float(gamma), float(theta_lr))
+        assert (defaults.horizon, defaults.total_timesteps, defaults.gamma, defaults.theta_lr, defaults.theta_lr_decay) == \
+            (int(horizon), int(steps), float(gamma), float(theta_lr), decay == "yes")
         assert defaults.learn == tuple(learn.split())
         mpc = envs.make_mpc(task, N=2)
         assert mpc.solver.lower() == (defaults.solver or solver).lower() == solver.lower()
