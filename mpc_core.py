@@ -274,7 +274,8 @@ class Solution:
 
     Public fields: success, status, iterations, solve_time [s], u0 (nu,), value (float),
     x (N+1, nx), u (N, nu); timed_out, nonfinite: whether a solver call behind it (the first
-    attempt or the IPOPT fallback) reached the time limit or met NaN/inf values. The primal-dual internals (w, lam_g, lam_x in the layout of the
+    attempt or the IPOPT fallback) reached the time limit or met NaN/inf values. The primal-dual
+    internals (w, lam_g, lam_x in the layout of the
     problem that was solved, and the parameter vector P = [s, a, θ, p]) make the solution
     a valid warm start and let the MPC compute sensitivities without re-solving.
     """
