@@ -292,6 +292,12 @@ if __name__ == "__main__":
     parser.add_argument("--fetch", action="store_true", help=f"download {FETCH_WHEEL} and keep its HPIPM build")
     parser.add_argument("--dir", default=None, help="target folder of --fetch (default: fetched_dir())")
     cli = parser.parse_args()
-    if cli.fetch:
-        print(f"HPIPM build in {fetch(cli.dir)}")
+    if cli.fetch and not cpu_has_avx2_fma():
+        print("this CPU lacks AVX2/FMA: nothing fetched, sqp_hpipm_direct uses CasADi's HPIPM build")
+    elif cli.fetch:
+        try:
+            print(f"HPIPM build in {fetch(cli.dir)}")
+        except Exception as error:  # no network, no such wheel, ...: harmless, CasADi's build is used
+            print(f"could not fetch the AVX2 HPIPM build ({type(error).__name__}: {error}); "
+                  "sqp_hpipm_direct uses CasADi's HPIPM build")
     print(f"default_library_dir(): {default_library_dir()} (None: CasADi's); AVX2+FMA CPU: {cpu_has_avx2_fma()}")

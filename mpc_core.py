@@ -54,6 +54,15 @@ import torch
 import hpipm_qp
 
 SOLVERS = ("ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct")  # names accepted by MPC(..., solver=...)
+AUTO_SOLVER = "auto"  # MPC(..., solver="auto"), the default: choose_solver picks one of SOLVERS from the OCP
+# choose_solver: an OCP with N·nx at least this takes sqp_hpipm_direct, smaller ones sqp_hpipm (whose loop in C
+# wins where the QPs are cheap). Nonlinear, measured (benchmarks/acados_comparison.py, sqp_hpipm_builds.py; ms per
+# warm solve): chain_mass n_mass 3 N 40 (N·nx 360) 1.79 direct vs 1.91 sqp_hpipm with CasADi's HPIPM build
+# (1.27 with the AVX2 build), n_mass 5 (840) 9.3 vs 10.9; n_mass 3 N 10 (90, the main job's) in two threads
+# 1.89 vs 1.12. QPs (one SQP iteration), MPCLayer forward + backward of 32 cold states, 2 threads, samples/s
+# direct vs sqp_hpipm: linear_system N 10 (N·nx 20) 1064 vs 1419, N 40 (80) 540 vs 465; hvac (96) 590 vs 185.
+DIRECT_MIN_HORIZON_STATES = 200  # nonlinear OCPs
+DIRECT_MIN_HORIZON_STATES_QP = 40  # QPs
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
 DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
@@ -104,6 +113,11 @@ BAND_MAX_HALF_WIDTH = 80  # wider bands take SuperLU (the banded LU's cost grows
 # full-LU backward: linear_system's batch 1.5x as fast on 2 processes, 1.1x on 2 threads), not where
 # CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
 PARALLEL_BACKENDS = ("threads", "processes")
+AUTO_BACKEND = "auto"  # backend="auto", the default of batches: choose_backend picks one of PARALLEL_BACKENDS per batch
+# choose_backend: batches of sqp_hpipm_direct solves this large go to worker processes. Measured (MPCLayer forward +
+# backward, cold states, 2 workers, samples/s threads vs processes): hvac batch 32 590 vs 518, 64 464 vs 552,
+# 128 398 vs 534; linear_system N 40 batch 32 540 vs 519, 256 (benchmarks/batch_throughput.py) 478 vs 578
+PROCESS_AUTO_MIN_BATCH = 64
 PROCESS_MIN_ITEMS = 8  # items per worker below which a batch stays in this process (a round trip is ~1 ms)
 PROCESS_MIN_CHUNK, PROCESS_MAX_CHUNK = 4, 16  # items sent to a worker process at a time (see _process_map)
 FORK_AVAILABLE = "fork" in multiprocessing.get_all_start_methods()
@@ -351,6 +365,42 @@ class ActiveSet:
         return np.concatenate([self.free, self.keep_rows]).astype(float)
 
 
+def is_qp(ocp: ParametricOCP) -> bool:
+    """True if, for fixed θ and p, the OCP is a QP in (x, u): dynamics and path constraints
+    affine, stage and terminal costs quadratic (their Hessians free of x and u). Its terminal
+    constraints (h_terminal) do not count here (see choose_solver)."""
+    z = ca.vertcat(ocp.x, ocp.u)
+
+    def affine(expr: ca.SX) -> bool:
+        return expr.numel() == 0 or not ca.depends_on(ca.jacobian(expr, z), z)
+
+    def quadratic(expr: ca.SX) -> bool:
+        return not ca.depends_on(ca.hessian(expr, z)[0], z)
+
+    return (affine(ocp.dynamics) and affine(ocp.h) and quadratic(ocp.stage_cost)
+            and quadratic(ocp.terminal_cost))
+
+
+def choose_solver(ocp: ParametricOCP) -> tuple[str, str]:
+    """The solver of MPC(..., solver="auto") for this OCP, and the reason (one line).
+
+    - terminal constraints (h_terminal): "fatrop" (neither SQP takes them; on cstr fatrop is about
+      3x as fast as IPOPT);
+    - otherwise "sqp_hpipm_direct" where the QPs dominate, N·nx ≥ DIRECT_MIN_HORIZON_STATES_QP for
+      a QP (`is_qp`: one SQP iteration), ≥ DIRECT_MIN_HORIZON_STATES for a nonlinear OCP, and
+      "sqp_hpipm" (CasADi's SQP, its loop in C) on smaller problems.
+    Every solver falls back to IPOPT on failure (MPC's `fallback`). A task whose OCP needs
+    another solver says so in its make_mpc (cartpole's swing-up: IPOPT)."""
+    if ocp.nhf > 0:
+        return "fatrop", f"terminal constraints (n_hf = {ocp.nhf}): fatrop, the fastest solver that takes them"
+    qp = is_qp(ocp)
+    kind, threshold = ("a QP", DIRECT_MIN_HORIZON_STATES_QP) if qp else ("nonlinear", DIRECT_MIN_HORIZON_STATES)
+    size = ocp.N * ocp.nx
+    if size >= threshold:
+        return "sqp_hpipm_direct", f"{kind}, N·nx = {size} ≥ {threshold}: the QPs dominate, HPIPM called directly"
+    return "sqp_hpipm", f"{kind}, N·nx = {size} < {threshold}: CasADi's SQP loop in C is faster on small problems"
+
+
 # --------------------------------------------------------------------------------------
 # The MPC
 # --------------------------------------------------------------------------------------
@@ -362,7 +412,9 @@ class MPC:
     Args:
         ocp: the problem.
         theta0: initial θ, name -> array (every name of ocp.theta).
-        solver: "ipopt" (default), "fatrop" (structure-exploiting interior point),
+        solver: "auto" (default: `choose_solver(ocp)` picks one of the following from the OCP and
+            says why in `self.solver_reason`; `self.solver` is the one chosen), "ipopt",
+            "fatrop" (structure-exploiting interior point),
             "sqp_hpipm" (CasADi's exact-Hessian sqpmethod whose QPs HPIPM solves by a Riccati
             recursion, through CasADi's HPIPM plugin) or "sqp_hpipm_direct" (the same
             algorithm with its loop in Python and HPIPM called directly, `_StructuredSQP`:
@@ -412,7 +464,7 @@ class MPC:
         self,
         ocp: ParametricOCP,
         theta0: Mapping[str, Any],
-        solver: str = "ipopt",
+        solver: str = AUTO_SOLVER,
         p0: Mapping[str, Any] | None = None,
         tol: float = DEFAULT_TOL,
         max_iter: int = DEFAULT_MAX_ITER,
@@ -423,8 +475,12 @@ class MPC:
         p_stage0: Mapping[str, Any] | None = None,
         time_limit: float | None = DEFAULT_TIME_LIMIT,
     ) -> None:
-        if solver not in SOLVERS:
-            raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
+        if solver == AUTO_SOLVER:
+            solver, self.solver_reason = choose_solver(ocp)
+        elif solver in SOLVERS:
+            self.solver_reason = "chosen by the caller"
+        else:
+            raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join((AUTO_SOLVER,) + SOLVERS)}")
         if solver in ("sqp_hpipm", "sqp_hpipm_direct") and ocp.nhf > 0:  # no terminal-stage slacks in either
             raise ValueError(f"solver {solver!r} does not support terminal constraints (h_terminal); "
                              "use 'ipopt' or 'fatrop'")
@@ -925,7 +981,7 @@ class MPC:
 
     def solve_batch(self, S: Any, theta: Any = None, actions: Any = None, p: Any = None,
                     warm_starts: Sequence[Solution | None] | None = None, workers: int = 1,
-                    p_stage: Any = None, backend: str = "threads") -> list[Solution]:
+                    p_stage: Any = None, backend: str = AUTO_BACKEND) -> list[Solution]:
         """Solve for each row of S (B, nx); results equal sequential `solve` calls.
 
         actions: None or (B, nu) (Q-problems); theta, p: one value for all, or per-sample
@@ -936,13 +992,16 @@ class MPC:
         over this process and workers - 1 worker processes (backend "processes", see
         `_process_map`; batches of fewer than PROCESS_MIN_ITEMS per worker stay in this process).
         Processes pay when Python holds the GIL for most of a solve
-        (sqp_hpipm_direct, whose loop is Python; see PARALLEL_BACKENDS).
+        (sqp_hpipm_direct, whose loop is Python; see PARALLEL_BACKENDS); backend "auto" (default)
+        takes `choose_backend(self.solver, workers, B)`.
         """
         self._check_backend(backend)
         S = np.asarray(S, dtype=float)
         if S.ndim != 2 or S.shape[1] != self.nx:
             raise ValueError(f"S has shape {S.shape}, expected (B, {self.nx})")
         B = S.shape[0]
+        if backend == AUTO_BACKEND:
+            backend = choose_backend(self.solver, workers, B)
 
         def per_sample(value: Any, n: int, parse, name: str) -> list:
             if value is None or isinstance(value, Mapping):
@@ -984,8 +1043,8 @@ class MPC:
 
     @staticmethod
     def _check_backend(backend: str) -> None:
-        if backend not in PARALLEL_BACKENDS:
-            raise ValueError(f"unknown parallel backend {backend!r}; choose from {PARALLEL_BACKENDS}")
+        if backend not in (AUTO_BACKEND,) + PARALLEL_BACKENDS:
+            raise ValueError(f"unknown parallel backend {backend!r}; choose from {(AUTO_BACKEND,) + PARALLEL_BACKENDS}")
 
     def _process_map(self, method: str, items: Sequence[tuple], workers: int) -> list:
         """[getattr(self, method)(*item) for item in items] over this process and workers - 1
@@ -1353,7 +1412,7 @@ class MPC:
         return g_theta.ravel(), g_s.ravel()
 
     def policy_vjps_batch(self, sols: Sequence[Solution], V: Any, workers: int = 1,
-                          backend: str = "threads") -> tuple[np.ndarray, np.ndarray]:
+                          backend: str = AUTO_BACKEND) -> tuple[np.ndarray, np.ndarray]:
         """`policy_vjps` of each solution: (vᵢᵀ∂π/∂θ (B, n_theta), vᵢᵀ∂π/∂s (B, nx)) for V (B, nu).
 
         workers > 1 with backend "processes" spreads them over worker processes as
@@ -1361,10 +1420,13 @@ class MPC:
         `sol.degenerate` and `degenerate_gradients` count as if computed here). Threads do not
         pay here (the many small numpy and CasADi calls of a VJP contend for the GIL: 2 threads
         were 1.5x slower than one), so backend "threads" computes them in this thread, as does
-        "processes" once a worker process failed or where the platform cannot fork.
+        "processes" once a worker process failed or where the platform cannot fork; "auto" (default)
+        decides as `solve_batch` does.
         """
         self._check_backend(backend)
         sols = list(sols)
+        if backend == AUTO_BACKEND:
+            backend = choose_backend(self.solver, workers, len(sols))
         V = np.asarray(V, dtype=float)
         if V.shape != (len(sols), self.nu):
             raise ValueError(f"V has shape {V.shape}, expected ({len(sols)}, {self.nu})")
@@ -1398,6 +1460,15 @@ class MPC:
 # --------------------------------------------------------------------------------------
 
 
+def choose_backend(solver: str, workers: int, batch: int) -> str:
+    """The parallel backend of a batch with backend "auto": worker processes for batches of at least
+    PROCESS_AUTO_MIN_BATCH sqp_hpipm_direct solves (its SQP loop and the KKT solves hold the GIL),
+    threads otherwise (CasADi's solvers release the GIL; small batches do not repay the round trips)."""
+    if workers > 1 and batch >= PROCESS_AUTO_MIN_BATCH and solver == "sqp_hpipm_direct" and FORK_AVAILABLE:
+        return "processes"
+    return "threads"
+
+
 class MPCLayer(torch.nn.Module):
     """The MPC as a torch module (float64). `layer.theta` is an nn.Parameter (n_theta,).
 
@@ -1413,10 +1484,11 @@ class MPCLayer(torch.nn.Module):
     whose KKT system was singular or ill-conditioned (regularized best effort, see
     MPC.active_set). `workers` > 1 spreads the batch solves over threads (backend "threads"),
     or the solves and the policy VJPs over this process and worker processes forked from it
-    (backend "processes"; see MPC.solve_batch and PARALLEL_BACKENDS for which pays when).
+    (backend "processes"; see MPC.solve_batch and PARALLEL_BACKENDS for which pays when);
+    backend "auto" (default) lets `choose_backend` pick per batch.
     """
 
-    def __init__(self, mpc: MPC, workers: int = 1, backend: str = "threads") -> None:
+    def __init__(self, mpc: MPC, workers: int = 1, backend: str = AUTO_BACKEND) -> None:
         super().__init__()
         MPC._check_backend(backend)
         self.mpc, self.workers, self.backend = mpc, workers, backend

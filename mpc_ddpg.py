@@ -83,8 +83,8 @@ class Args:
     """MPC horizon N (None: the task's RL_DEFAULTS.horizon)"""
     learn: tuple[str, ...] | None = None
     """learnable θ groups passed to envs.make_mpc (None: the task's RL_DEFAULTS.learn)"""
-    solver: Literal["ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct"] | None = None
-    """NLP solver of the MPC (None: the task's RL_DEFAULTS.solver, else its make_mpc's)"""
+    solver: Literal["auto", "ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct"] | None = None
+    """NLP solver of the MPC (None: the task's RL_DEFAULTS.solver, else its make_mpc's; "auto": mpc_core.choose_solver)"""
     mpc_tol: float = 1e-6
     """NLP tolerance of the MPC"""
     mpc_max_iter: int = 100
@@ -92,8 +92,8 @@ class Args:
     mpc_time_limit: float = DEFAULT_TIME_LIMIT
     """wall-time limit of each MPC solver call [s]; a solve that reaches it fails (logged as mpc/timeouts)"""
     workers: int | None = None
-    """threads for the MPC batch solves (MPCLayer workers; None: one per CPU this
-    process may use)"""
+    """parallel workers of the MPC batch solves (MPCLayer workers, threads or worker processes as
+    mpc_core.choose_backend picks per batch; None: one per CPU this process may use)"""
     actor: Literal["mpc", "mlp"] = "mpc"
     """the actor: the MPC (θ learned) or CleanRL's MLP (baseline)"""
     theta_transform: Literal["exp", "square"] = "exp"
@@ -507,6 +507,10 @@ def main(args: Args, stop_after: int | None = None):
         )
     is_mpc = isinstance(actor, MPCActor)
     mpc = actor.layer.mpc if is_mpc else None
+    if is_mpc:
+        print(f"MPC solver: {mpc.solver} ({mpc.solver_reason})")
+        if checkpoint is None:
+            writer.add_text("mpc/solver", f"{mpc.solver}: {mpc.solver_reason}")
     # the MLP actor starts with the critics at learning_starts (CleanRL); the MPC actor at actor_starts
     actor_starts = max(args.actor_starts, args.learning_starts) if is_mpc else args.learning_starts
     qf1 = QNetwork(eval_env)

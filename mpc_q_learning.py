@@ -140,8 +140,8 @@ class Args:
     violation_cost=penalty cost_at_successor=False on linear_system (the paper's MDP as written)"""
     horizon: int | None = None
     """MPC horizon N (None: the task's RL_DEFAULTS.q_learning.horizon)"""
-    solver: Literal[SOLVERS] | None = None
-    """NLP solver of the MPC (None: the task's RL_DEFAULTS.q_learning.solver, else ipopt;
+    solver: Literal[("auto", *SOLVERS)] | None = None
+    """NLP solver of the MPC (None: the task's RL_DEFAULTS.q_learning.solver, else its make_mpc's;
     linear_system: sqp_hpipm, its MPC being a QP)"""
     mpc_time_limit: float = DEFAULT_TIME_LIMIT
     """wall-time limit of each MPC solver call [s]; a solve that reaches it fails (logged as mpc/timeouts)"""
@@ -501,7 +501,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     horizon = args.horizon if args.horizon is not None else defaults.horizon
     learning_rate = args.learning_rate if args.learning_rate is not None else defaults.learning_rate
     learn = args.learn or defaults.learn
-    solver = args.solver or defaults.solver or "ipopt"
+    solver = args.solver or defaults.solver  # None: the task's make_mpc default
     episode_length = args.episode_length or defaults.episode_length
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -515,8 +515,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     except ValueError as e:  # a task option that the env rejects
         raise SystemExit(f"error: --env-kwargs: {e}") from None
     try:
-        mpc = envs.make_mpc(args.env, N=horizon, solver=solver, learn=learn, gamma=args.gamma,
-                            time_limit=args.mpc_time_limit, **mpc_kwargs)
+        mpc = envs.make_mpc(args.env, N=horizon, learn=learn, gamma=args.gamma, time_limit=args.mpc_time_limit,
+                            **({} if solver is None else {"solver": solver}), **mpc_kwargs)
     except ValueError as e:  # --learn names that the env's MPC does not have
         raise SystemExit(f"error: --learn: {e}") from None
     if checkpoint is not None:
@@ -526,6 +526,8 @@ def main(args: Args, stop_after: int | None = None) -> dict:
             raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
 
+    solver = mpc.solver
+    print(f"MPC solver: {mpc.solver} ({mpc.solver_reason})")
     run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name) if checkpoint is None else args.resume
     state = None if checkpoint is None else checkpoint["resume"]

@@ -1,7 +1,9 @@
 """Forward MPC solves side by side: ours (mpc_core) vs acados on the same chain_mass OCP.
 
-Ours, three configurations of envs.make_mpc("chain_mass", n_mass=n, N=40), timed in the same rounds:
-    default      the task's default solver, sqp_hpipm: CasADi's sqpmethod (exact Hessian) with its HPIPM
+Ours, four configurations of envs.make_mpc("chain_mass", n_mass=n, N=40), timed in the same rounds:
+    default      no solver argument: mpc_core's "auto" (choose_solver; here sqp_hpipm_direct, N·nx ≥ 200,
+                 with the AVX2 build if fetched, else CasADi's: then it is the "direct" column)
+    sqp_hpipm    the default before issue 25: CasADi's sqpmethod (exact Hessian) with its HPIPM
                  plugin, derivatives from compiled per-stage functions
     direct       sqp_hpipm_direct: the same algorithm with the loop in mpc_core (`_StructuredSQP`) and HPIPM
                  called through ctypes, boxes only on finite bounds, workspaces allocated once; CasADi's
@@ -20,7 +22,7 @@ acados: the same OCP, built in a separate process from the acados venv (benchmar
 
 States: a closed loop of the true env under our MPC (warm-started). Every solver then solves the MPC at
 these states in order, each warm-started from its own previous solution shifted one stage; rounds
-alternate (acados, default, direct, direct_avx2, acados, ...) so that load drift hits all. The first state of every
+alternate (acados, then ours, in an order rotated by one each round) so that load drift hits all. The first state of every
 round (cold) is left out of the statistics. Times: median per solve [ms] (ours: the MPC.solve wall time;
 acados: the AcadosOcpSolver.solve() wall time), iterations per solve, max |Δu0| against acados.
 
@@ -61,14 +63,15 @@ acados is not a dependency of this project; install it in a separate venv:
 
 and point the benchmark at it with --acados-python or $ACADOS_PYTHON (default {default})."""
 # our configurations: label -> make_mpc options (besides n_mass, N, tol)
-CONFIGS = {"default": {},  # the task's default solver: sqp_hpipm (CasADi's sqpmethod + its HPIPM plugin)
+CONFIGS = {"default": {},  # make_mpc's default, solver "auto" (mpc_core.choose_solver)
+           "sqp_hpipm": {"solver": "sqp_hpipm"},  # the default before issue 25 (CasADi's sqpmethod + its HPIPM plugin)
            "direct": {"solver": "sqp_hpipm_direct", "solver_options": {"sqp_hpipm_direct.library_dir": "casadi"}},
            "direct_avx2": {"solver": "sqp_hpipm_direct"}}  # + the AVX2 HPIPM build (library_dir set below)
 PER_CONFIG = ("ms", "ratio", "iterations", "qp_iterations", "failures", "max_du0", "mean_ms", "python_ms",
               "hess_ms", "jac_fg_ms", "qp_ms", "hpipm_ms")
 COLUMNS = ("n_mass", "nx", "N", "states", "rounds", "acados_ms", "acados_iterations", "acados_qp_iterations",
            "acados_failures", "acados_mean_ms", "acados_time_tot_ms", "acados_lin_ms", "acados_qp_ms",
-           "acados_qp_solver_call_ms", "acados_reg_ms", "acados_build_s",
+           "acados_qp_solver_call_ms", "acados_reg_ms", "acados_build_s", "default_solver", "default_library",
            *(f"{c}_{k}" for c in CONFIGS for k in PER_CONFIG))
 # *_ms: median per solve [ms], except the breakdown columns (mean_ms, python_ms .. hpipm_ms, acados_time_tot_ms
 # .. acados_reg_ms): mean per solve [ms], so that the parts add up. ratio: ms / acados_ms. qp_iterations:
@@ -83,8 +86,8 @@ class Args:
     """MPC horizon"""
     steps: int = 40
     """closed-loop states (each solver solves at all of them per round)"""
-    rounds: int = 3
-    """alternating timing rounds per solver"""
+    rounds: int = 4
+    """alternating timing rounds per solver (a multiple of our 4 configurations: each takes every position once)"""
     seed: int = 0
     """seed of the env reset"""
     tol: float = 1e-8
@@ -213,6 +216,7 @@ def our_round(mpc, states: list[np.ndarray]) -> dict:
 
 def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path, avx2_dir: str) -> dict:
     import envs
+    import hpipm_qp
 
     env = envs.make_env("chain_mass", n_mass=n_mass)
     mpcs = {}
@@ -220,17 +224,20 @@ def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path,
         if label == "direct_avx2":
             options = {**options, "solver_options": {"sqp_hpipm_direct.library_dir": avx2_dir}}
         mpcs[label] = envs.make_mpc("chain_mass", n_mass=n_mass, N=args.N, tol=args.tol, **options)
-    assert mpcs["default"].solver == "sqp_hpipm", mpcs["default"].solver
-    states = record_states(env, mpcs["default"], args.steps, args.seed)
+    print(f"n_mass {n_mass}: default solver {mpcs['default'].solver} ({mpcs['default'].solver_reason})", flush=True)
+    states = record_states(env, mpcs["sqp_hpipm"], args.steps, args.seed)
     problem = tmp / f"problem_{n_mass}.npz"
-    problem_file(mpcs["default"], states, args, problem)
+    problem_file(mpcs["sqp_hpipm"], states, args, problem)
     worker = AcadosWorker(python, worker_env, problem)
     try:
         acados, ours = [], {label: [] for label in mpcs}
+        labels = list(mpcs)
         for r in range(args.rounds):
             acados.append(worker.round(tmp / f"acados_{n_mass}_{r}.npz"))
-            for label, mpc in mpcs.items():
-                ours[label].append(our_round(mpc, states))
+            # our configurations in a rotated order each round: the one right after acados' round ran
+            # up to 1.4x slower than the same configuration later in the round
+            for label in labels[r % len(labels):] + labels[:r % len(labels)]:
+                ours[label].append(our_round(mpcs[label], states))
     finally:
         worker.close()
 
@@ -250,7 +257,8 @@ def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path,
            "acados_mean_ms": mean_ms(acados, "wall_s"),
            "acados_time_tot_ms": mean_ms(acados, "time_tot_s"), "acados_lin_ms": mean_ms(acados, "time_lin_s"),
            "acados_qp_ms": mean_ms(acados, "time_qp_s"), "acados_reg_ms": mean_ms(acados, "time_reg_s"),
-           "acados_qp_solver_call_ms": mean_ms(acados, "time_qp_solver_call_s"), "acados_build_s": worker.build_s}
+           "acados_qp_solver_call_ms": mean_ms(acados, "time_qp_solver_call_s"), "acados_build_s": worker.build_s,
+           "default_solver": mpcs["default"].solver, "default_library": hpipm_qp.default_library_dir() or "casadi"}
     for label, res in ours.items():
         row.update({f"{label}_ms": ms(res, "wall_s"), f"{label}_ratio": ms(res, "wall_s") / row["acados_ms"],
                     f"{label}_iterations": float(np.mean(stack(res, "iterations"))),
@@ -267,16 +275,17 @@ def benchmark(n_mass: int, args: Args, python: str, worker_env: dict, tmp: Path,
 
 def print_table(rows: list[dict]) -> None:
     print("Median ms per warm solve, ratio to acados; iterations (SQP) and HPIPM iterations per solve; max |Δu0| vs acados.")
-    print("default: sqp_hpipm (CasADi's sqpmethod + HPIPM plugin); direct: sqp_hpipm_direct with CasADi's HPIPM build;"
+    print("default: no solver argument (\"auto\"); sqp_hpipm: CasADi's sqpmethod + HPIPM plugin, the default before;"
+          " direct: sqp_hpipm_direct with CasADi's HPIPM build;"
           " direct_avx2: sqp_hpipm_direct with the AVX2 HPIPM build (python hpipm_qp.py --fetch).")
-    print("| n_mass | acados ms | default ms (ratio) | direct ms (ratio) | direct_avx2 ms (ratio) |"
-          " iterations (acados / default / direct) | HPIPM iterations (acados / direct) | max \\|Δu0\\| |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| n_mass | acados ms | default ms (ratio) | sqp_hpipm ms (ratio) | direct ms (ratio) | direct_avx2 ms (ratio) |"
+          " iterations (acados / sqp_hpipm / direct) | HPIPM iterations (acados / direct) | max \\|Δu0\\| |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         cells = [f"{r[c + '_ms']:.2f} ({r[c + '_ratio']:.2f})" for c in CONFIGS]
         du0 = max(r[c + "_max_du0"] for c in CONFIGS)
         print(f"| {r['n_mass']} | {r['acados_ms']:.2f} | " + " | ".join(cells) +
-              f" | {r['acados_iterations']:.2f} / {r['default_iterations']:.2f} / {r['direct_iterations']:.2f} | "
+              f" | {r['acados_iterations']:.2f} / {r['sqp_hpipm_iterations']:.2f} / {r['direct_iterations']:.2f} | "
               f"{r['acados_qp_iterations']:.1f} / {r['direct_qp_iterations']:.1f} | {du0:.1e} |")
     print()
     print("Where the time goes (mean ms per solve). direct*: MPC.solve wall = Python around the solver + SQP ="

@@ -5,7 +5,10 @@ random cotangent v, which gives vᵀ∂π/∂θ and vᵀ∂π/∂s per sample. S
 in its state bounds; chain_mass from the env's resets (seeds 0..B-1). Each configuration is
 timed REPEATS times in one process, interleaved; the median is reported. Rows:
 
-    linear_system N=40: ipopt (the task's default solver), sqp_hpipm, sqp_hpipm_direct (each also
+    default (both tasks): make_mpc and MPCLayer with no solver and no backend argument (MPC's
+                        solver "auto" and MPCLayer's backend "auto"; column chosen), on 1 and on
+                        `workers` workers; the targets of issue 25 compare it with the ipopt row
+    linear_system N=40: ipopt (the task's default solver before issue 25), sqp_hpipm, sqp_hpipm_direct (each also
                         on threads), and "sqp_hpipm_direct qp": sqp_hpipm_direct with
                         HPIPM's classical Riccati recursion (option ric_alg 0, see MPC),
                         also on threads and
@@ -41,15 +44,18 @@ from benchmarks import write_csv  # noqa: E402
 import envs  # noqa: E402
 from envs import linear_system  # noqa: E402
 import hpipm_qp  # noqa: E402
+import mpc_core  # noqa: E402
 from mpc_core import MPCLayer  # noqa: E402
 
 torch.set_num_threads(1)
 
-COLUMNS = ("task", "solver", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
+COLUMNS = ("task", "solver", "chosen", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
            "polished", "full_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
 DIRECT_QP = "sqp_hpipm_direct qp"
 SOLVER_VARIANTS = {DIRECT_QP: ("sqp_hpipm_direct", {"sqp_hpipm_direct.ric_alg": 0})}  # row label -> (solver, options)
+DEFAULT = "default"  # row label: no solver argument to make_mpc, no backend argument to MPCLayer
+DEFAULT_SPEEDUP_TARGET = 6.0  # issue 25: linear_system's default row ≥ 6x the ipopt row (the former default)
 
 
 @dataclasses.dataclass
@@ -90,7 +96,9 @@ def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, 
 
 def main(args: Args) -> list[dict]:
     k = args.workers
-    configs = [("linear_system", "ipopt", None, 1, "threads"), ("linear_system", "sqp_hpipm", None, 1, "threads"),
+    configs = [("linear_system", DEFAULT, None, 1, None), ("linear_system", DEFAULT, None, k, None),
+               ("chain_mass", DEFAULT, None, 1, None), ("chain_mass", DEFAULT, None, k, None),
+               ("linear_system", "ipopt", None, 1, "threads"), ("linear_system", "sqp_hpipm", None, 1, "threads"),
                ("linear_system", "sqp_hpipm", None, k, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, 1, "threads"),
                ("linear_system", "sqp_hpipm_direct", None, k, "threads"),
@@ -108,26 +116,31 @@ def main(args: Args) -> list[dict]:
         key = (task, solver, jit)
         if key not in layers:
             name, options = SOLVER_VARIANTS.get(solver, (solver, {}))
-            layers[key] = envs.make_mpc(task, solver=name, jit=jit, solver_options=options, **size)
+            chosen = {} if solver == DEFAULT else {"solver": name, "solver_options": options}
+            layers[key] = envs.make_mpc(task, jit=jit, **chosen, **size)
             layers[key].solve(S[0])  # builds the solver (and loads or compiles its Functions)
     v = {task: torch.as_tensor(np.random.default_rng(1).standard_normal((args.batch, layers[(task, "sqp_hpipm", None)].nu)))
          for task in batches}
     times = {c: [] for c in configs}
+    chosen_backend = {}
     for _ in range(args.repeats):  # interleaved, so that a load change hits every configuration
         for task, solver, jit, workers, backend in configs:
-            layer = MPCLayer(layers[(task, solver, jit)], workers=workers, backend=backend)
+            layer = MPCLayer(layers[(task, solver, jit)], workers=workers, **({} if backend is None else {"backend": backend}))
             times[(task, solver, jit, workers, backend)].append(time_batch(layer, batches[task][0], v[task]))
+            chosen_backend[(task, solver, jit, workers, backend)] = backend or mpc_core.choose_backend(
+                layer.mpc.solver, workers, args.batch)
     rows = []
     for (task, solver, jit, workers, backend), ts in times.items():
         fwd, bwd, failed, polished, full_lu = (float(np.median([t[i] for t in ts])) for i in range(5))
-        rows.append({"task": task, "solver": solver, "jit": "default" if jit is None else jit, "workers": workers,
-                     "backend": backend, "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
+        rows.append({"task": task, "solver": solver, "chosen": layers[(task, solver, jit)].solver,
+                     "jit": "default" if jit is None else jit, "workers": workers,
+                     "backend": chosen_backend[(task, solver, jit, workers, backend)], "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "polished": polished,
                      "full_lu": full_lu, "target": TARGETS[task]})
-    print(f"{'task':14s} {'solver':23s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
+    print(f"{'task':14s} {'solver':23s} {'chosen':17s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
           f"{'failed':>6s} {'polished':>8s} {'full LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
-        print(f"{r['task']:14s} {r['solver']:23s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
+        print(f"{r['task']:14s} {r['solver']:23s} {r['chosen']:17s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
               f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['full_lu']:9.0%}")
     for (task, solver, jit), mpc in layers.items():  # one untimed pass: HPIPM's iterations per cold solve
         if mpc.solver == "sqp_hpipm_direct":
@@ -136,6 +149,11 @@ def main(args: Args) -> list[dict]:
                 mpc.solve(s)
                 qp_iterations += mpc._get_solver("V", mpc.solver, False).stats()["qp_iterations"]
             print(f"{task} {solver}: {qp_iterations / args.batch:.2f} HPIPM iterations per solve")
+    ipopt = next(r["samples_per_s"] for r in rows if r["task"] == "linear_system" and r["solver"] == "ipopt")
+    for r in rows:
+        if r["task"] == "linear_system" and r["solver"] == DEFAULT:
+            print(f"linear_system default ({r['chosen']}, {r['workers']} worker(s), {r['backend']}): "
+                  f"{r['samples_per_s'] / ipopt:.1f}x the ipopt row (target ≥ {DEFAULT_SPEEDUP_TARGET:g}x)")
     library = hpipm_qp.default_library_dir() or "CasADi's build"
     print(f"HPIPM of sqp_hpipm_direct: {library} (python hpipm_qp.py --fetch gets the AVX2 build)")
     for task, target in TARGETS.items():

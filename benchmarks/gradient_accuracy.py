@@ -9,7 +9,7 @@ compared with central finite differences of π(θ) = u0*(s; θ) from a separate,
 reference MPC of the same task (IPOPT at 1e-14, no bound relaxation; see REF_TOLS).
 
 Tasks
-    linear_system     TD3 defaults (N = 10, θ = V0, b, f, A, B, IPOPT). The disturbance pushes
+    linear_system     TD3 defaults (N = 10, θ = V0, b, f, A, B, sqp_hpipm: "auto"). The disturbance pushes
                       x_0 onto its bound x_0 ≥ 0 often; PROBE_FRACTION of the states are
                       closed-loop states with x_0 moved to an offset of BOUNDARY_OFFSETS from
                       the bound, and ISSUE_STATE (issue 8) is always included.

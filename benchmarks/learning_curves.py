@@ -63,7 +63,7 @@ THREAD_VARS = {var: "1" for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "
 TASKS = ("chain_mass", "linear_system")
 # env steps of the table per task: linear_system the scripts' default (TOTAL_TIMESTEPS); chain_mass
 # half its default 6000, so that the grid fits in ~90 min on 2 cores
-BUDGETS = {"chain_mass": 3000, "linear_system": 3000, "hvac": 3000, "cartpole": 3000}
+BUDGETS = {"chain_mass": 3000, "linear_system": 3000, "hvac": 3000, "cartpole": 3000, "cstr": 3000}
 # trials that run longer than the budget: the main job `python mpc_td3.py --env chain_mass` runs its
 # default 6000 steps; the table reads its evaluation at the budget and adds a row at 6000
 LONGER_RUNS = {("chain_mass", "MPC-TD3"): 6000}
@@ -92,7 +92,8 @@ SMOKE_BUDGET = 200
 # rough CPU seconds per env step, to start the longest trials first
 COST_PER_STEP = {("chain_mass", "mpc"): 0.075, ("chain_mass", "mlp"): 0.006, ("linear_system", "mpc"): 0.03,
                  ("linear_system", "mlp"): 0.005, ("linear_system", "q"): 0.01, ("hvac", "mpc"): 0.3,
-                 ("hvac", "mlp"): 0.006, ("cartpole", "mpc"): 0.15, ("cartpole", "mlp"): 0.006}
+                 ("hvac", "mlp"): 0.006, ("cartpole", "mpc"): 0.15, ("cartpole", "mlp"): 0.006,
+                 ("cstr", "mpc"): 0.3, ("cstr", "mlp"): 0.006}
 COST_FLOOR = 0.5  # the log-scale cost band's lower edge is at least this fraction of the mean cost
 COLUMNS = ("task", "method", "seed", "step", "eval_return", "violation", "wall_time")
 METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "Q-learning", Q_TUNED, "MLP-TD3", MLP_LONG)

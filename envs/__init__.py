@@ -51,7 +51,7 @@ class QLearningDefaults:
     env_options: dict = dataclasses.field(default_factory=dict)  # make_env options (e.g. the paper's cost)
     plot_lines: dict = dataclasses.field(default_factory=dict)  # --plot: reference value per θ group
     plot_bounds: dict = dataclasses.field(default_factory=dict)  # --plot: (lower, upper) per state column x_i
-    # NLP solver of mpc_q_learning.py (--solver; None: "ipopt"), e.g. "sqp_hpipm" for a task whose
+    # NLP solver of mpc_q_learning.py (--solver; None: make_mpc's default), e.g. "sqp_hpipm" for a task whose
     # MPC is a QP (one SQP iteration, HPIPM's Riccati recursion)
     solver: str | None = None
 

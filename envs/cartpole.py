@@ -122,7 +122,14 @@ THETA_INITIAL = {
 }
 
 
-def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("q_diag", "r", "m", "l"),
+# The swing-up is non-convex, so the default solver is IPOPT rather than mpc_core's "auto" choice. Measured
+# (closed-loop evaluation episodes, env seeds 10000/10001, no IPOPT fallback): IPOPT returns −19.63/−19.10,
+# 0 failed solves; sqp_hpipm ("auto" at N·nx = 160) failed 62/100 and 42/100 solves; sqp_hpipm_direct
+# converged on all but found a worse local solution on seed 10001 (return −39.08).
+DEFAULT_SOLVER = "ipopt"
+
+
+def make_mpc(N: int = 40, solver: str = DEFAULT_SOLVER, learn: Sequence[str] = ("q_diag", "r", "m", "l"),
              gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """Swing-up MPC with the nominal pole (no friction), multiple shooting with RK4.
 

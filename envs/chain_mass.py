@@ -467,9 +467,9 @@ def make_mpc(
     (x - x_ref)ᵀ Q (x - x_ref), |u_i| ≤ U_MAX_M_PER_S, and, if z_min is given, the relaxed
     floor h = z_min - z_j ≤ 0 for every free ball (slack penalty h_weight).
 
-    solver: None picks the fastest robust option, "sqp_hpipm" (exact-Hessian SQP with HPIPM,
-    IPOPT as fallback on failure), or "ipopt" when a floor z_min is set (sqp_hpipm takes no
-    terminal constraints). Any name of mpc_core.SOLVERS may be given.
+    solver: None: "auto" (mpc_core.choose_solver: sqp_hpipm for small N·nx, sqp_hpipm_direct for
+    large, IPOPT as fallback on failure), or "ipopt" when a floor z_min is set (the SQPs take no
+    terminal constraints). "auto" or any name of mpc_core.SOLVERS may be given.
 
     θ (learnable, mpc.theta_names) is the subset of these selected by `learn`:
         dense_cost=False: "q_diag" (nx,), "r_diag" (3,)   (learn "Q" / "R")
@@ -562,7 +562,7 @@ def make_mpc(
         **constraints,
     )
     if solver is None:
-        solver = "ipopt" if z_min is not None else "sqp_hpipm"
+        solver = "ipopt" if z_min is not None else "auto"
     return MPC(ocp, theta0=theta0, solver=solver, p0=p0, **mpc_options)
 
 

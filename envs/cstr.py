@@ -173,7 +173,7 @@ THETA_INITIAL = {
 }
 
 
-def make_mpc(N: int = 20, solver: str = "fatrop",
+def make_mpc(N: int = 20, solver: str = "auto",
              learn: Sequence[str] = ("q", "r", "E_R", "heat_of_reaction", "backoff"),
              gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """Tracking MPC with the nominal kinetics and no disturbance, multiple shooting with RK4.
@@ -183,7 +183,7 @@ def make_mpc(N: int = 20, solver: str = "fatrop",
         s.t. x_{k+1} = RK4(x_k, u_k; T_FEED_K, E/R, −ΔH),  T_C_MIN_K ≤ T_c,k ≤ T_C_MAX_K,
              T_k − T_MAX_K + backoff ≤ σ_k,  σ_k ≥ 0   (k = 1..N)
 
-    The terminal bound (h_terminal) rules out solver "sqp_hpipm"; fatrop is ~3x faster than IPOPT.
+    The terminal bound (h_terminal) rules out both SQP solvers; "auto" picks fatrop (~3x as fast as IPOPT).
 
     Args:
         N: horizon [steps]; solver: NLP solver of mpc_core.MPC; learn: learnable θ groups (the

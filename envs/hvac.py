@@ -202,7 +202,7 @@ THETA_INITIAL = {
 U_REGULARIZATION = 1e-3  # €/kW² per step: keeps the QP strictly convex in u
 
 
-def make_mpc(N: int = FORECAST_HORIZON, solver: str = "sqp_hpipm",
+def make_mpc(N: int = FORECAST_HORIZON, solver: str = "auto",
              learn: Sequence[str] = ("R_im", "R_ie", "R_eo", "C_in", "C_m", "C_e", "backoff", "comfort_weight"),
              gamma: float = 1.0, theta0: dict | None = None, **options: Any):
     """The economic MPC with the nominal (wrong) RC model and exact-forecast stage parameters.

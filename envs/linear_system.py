@@ -119,7 +119,7 @@ THETA_INITIAL = {
 }
 
 
-def make_mpc(N: int = 40, solver: str = "ipopt", learn: Sequence[str] = ("V0", "b", "f", "A", "B"),
+def make_mpc(N: int = 40, solver: str = "auto", learn: Sequence[str] = ("V0", "b", "f", "A", "B"),
              gamma: float = 0.9, theta0: dict | None = None, **options: Any):
     """The paper's MPC (section 5.2) with nominal model x+ = A x + B u + b.
 

@@ -317,7 +317,7 @@ def test_bad_input_raises_with_a_clear_message(linear_mpc):
         linear_mpc.solve(s, action=np.array([3.0]))
     with pytest.raises(ValueError, match="S has shape"):
         linear_mpc.solve_batch(np.zeros((4, 3)))
-    with pytest.raises(ValueError, match="unknown solver 'snopt'; known solvers: ipopt, fatrop"):
+    with pytest.raises(ValueError, match="unknown solver 'snopt'; known solvers: auto, ipopt, fatrop"):
         envs.make_mpc("linear_system", solver="snopt")
     with pytest.raises(ValueError, match="unknown env 'pendulum'; known envs: linear_system, chain_mass, hvac, cartpole"):
         envs.make_env("pendulum")

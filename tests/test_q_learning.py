@@ -254,7 +254,7 @@ def test_linear_system_violation_costs():
 def test_failed_solves_skip_the_update():
     mpc = envs.make_mpc("linear_system", N=N_SHORT)
     batch, timer = collect_transitions(mpc, 3)
-    starved = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1)
+    starved = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1, solver="ipopt")  # an SQP solves the QP in 1
     failed = starved.solve(batch[0].obs, action=np.array([0.9]))
     assert not failed.success
     batch[1].sol_q = failed
@@ -376,7 +376,7 @@ def test_q_from_v_needs_the_same_point():
     sol_v = mpc.solve(s)
     assert mpc.solve(s, action=sol_v.u0 + 0.1, warm_start=sol_v).status != Q_FROM_V  # another action
     assert mpc.solve(s + 1e-6, action=sol_v.u0, warm_start=sol_v).status != Q_FROM_V  # another state
-    failed = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1).solve(s)
+    failed = envs.make_mpc("linear_system", N=N_SHORT, max_iter=1, solver="ipopt").solve(s)
     assert not failed.success and mpc.solve(s, action=failed.u0, warm_start=failed).status != Q_FROM_V
     sol_q = mpc.solve(s, action=sol_v.u0, warm_start=sol_v)
     assert mpc.solve(s, action=sol_v.u0, warm_start=sol_q).status != Q_FROM_V  # a Q-solution is not a V-solution

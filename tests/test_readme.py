@@ -39,8 +39,8 @@ def test_readme_quotes_the_scripts_defaults():
         assert (defaults.horizon, defaults.total_timesteps, defaults.gamma, defaults.theta_lr, defaults.theta_lr_decay) == \
             (int(horizon), int(steps), float(gamma), float(theta_lr), decay == "yes")
         assert defaults.learn == tuple(learn.split())
-        mpc = envs.make_mpc(task, N=2)
-        assert mpc.solver.lower() == (defaults.solver or solver).lower() == solver.lower()
+        mpc = envs.make_mpc(task, N=int(horizon))  # the solver "auto" picks at the scripts' horizon
+        assert mpc.solver.lower() == (defaults.solver or mpc.solver).lower() == solver.lower()
         assert sorted(defaults.positive or ("–",)) == sorted(positive.split()), task
     for script in (mpc_td3, mpc_ddpg):
         assert script.Args().batch_size == 32 and "(batch 32, τ, noise, ...)" in text

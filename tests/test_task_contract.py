@@ -120,9 +120,11 @@ def test_td3_ddpg_train_the_mpc_actor_on_the_new_tasks(script, task, tmp_path, m
 @pytest.mark.parametrize("task", TASKS)
 def test_q_learning_runs_on_every_task(task, tmp_path):
     q = envs.rl_defaults(task).q_learning
-    out = mpc_q_learning.main(mpc_q_learning.Args(env=task, total_episodes=2, episode_length=6, horizon=6,
+    # hvac's first 6 steps cost nothing (no heating needed), so their TD errors and θ's update are 0
+    length = 12 if task == "hvac" else 6
+    out = mpc_q_learning.main(mpc_q_learning.Args(env=task, total_episodes=2, episode_length=length, horizon=6,
                                                   runs_dir=str(tmp_path), progress_bar=False))
-    assert out["failures"] == 0 and out["n_steps"] == 2 * 6 + 6
+    assert out["failures"] == 0 and out["n_steps"] == 3 * length
     assert list(out["theta"]) == envs.make_mpc(task, N=2, learn=q.learn).theta_names
     first = np.array(out["training_rows"][0][1:-2])
     assert np.all(np.isfinite(list(out["theta"].values())))

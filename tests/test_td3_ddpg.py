@@ -42,6 +42,7 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, 
     args = script.Args(env="linear_system", seed=3, save_model=True, **TINY)
     result = script.main(args)
     printed = capsys.readouterr().out
+    assert "MPC solver: sqp_hpipm (a QP, N·nx = 10 < 40" in printed  # what "auto" chose at horizon 5, and why
     assert set(result["outputs"]) >= {"run folder (TensorBoard events)", "model"}
     for path in result["outputs"].values():  # every output exists and its path is printed at the end
         assert os.path.exists(path) and f"  {path}  (" in printed.split("wrote:")[-1], (path, printed)
@@ -217,7 +218,7 @@ def test_failed_sample_is_masked_out_of_the_actor_loss(monkeypatch):
 
 def test_real_solver_failures_give_a_finite_zero_gradient():
     torch.manual_seed(0)
-    actor, qf1 = make_actor(mpc_max_iter=1, mpc_tol=1e-12)  # IPOPT cannot converge in one iteration
+    actor, qf1 = make_actor(mpc_max_iter=1, mpc_tol=1e-12, solver="ipopt")  # IPOPT cannot converge in one iteration
     grad, success = actor_loss_grad(actor, qf1, OBS)
     assert not success.any()
     assert torch.all(torch.isfinite(grad)) and torch.all(grad == 0)
