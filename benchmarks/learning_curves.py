@@ -458,6 +458,40 @@ def verdicts(rows: list[dict], trials: list[Trial]) -> list[str]:
     return lines
 
 
+KEEP_FRACTION = 0.8  # issue 24: the final evaluation keeps at least this fraction of the run's best gain
+
+
+def gain_kept(untrained: float, best: float, final: float) -> float:
+    """(final − untrained) / (best − untrained): the fraction of a run's best gain over the untrained
+    MPC that its final evaluation keeps (1 if the run never beat the untrained MPC and ends equal)."""
+    if best <= untrained:
+        return 1.0 if final >= untrained else -np.inf
+    return (final - untrained) / (best - untrained)
+
+
+def gain_kept_table(rows: list[dict], trials: list[Trial]) -> str:
+    """Per MPC method, task and seed: untrained, best and final evaluation up to the table step,
+    the gain kept, and whether the final beats the untrained MPC and keeps KEEP_FRACTION of the gain."""
+    lines = ["| task | method | seed | untrained | best (step) | final (step) | gain kept | holds |",
+             "|---|---|---|---|---|---|---|---|"]
+    for task, method, step in table_entries(trials):
+        if not method.startswith("MPC-") or step != next(t.table_step for t in trials if t.task == task
+                                                          and t.method == method):
+            continue
+        untrained = {r["seed"]: r["eval_return"] for r in final_values(rows, task, UNTRAINED, 0)}
+        for final in final_values(rows, task, method, step):
+            seed = final["seed"]
+            curve = [r for r in rows if r["task"] == task and r["method"] == method and r["seed"] == seed
+                     and r["step"] <= step]
+            best = max(curve, key=lambda r: r["eval_return"])
+            base = untrained.get(seed, curve[0]["eval_return"])
+            kept = gain_kept(base, best["eval_return"], final["eval_return"])
+            holds = final["eval_return"] > base and kept >= KEEP_FRACTION
+            lines.append(f"| {task} | {method} | {seed} | {base:.4g} | {best['eval_return']:.4g} ({best['step']}) | "
+                         f"{final['eval_return']:.4g} ({step}) | {kept:.0%} | {'yes' if holds else 'NO'} |")
+    return "\n".join(lines)
+
+
 def report(args: Args, trials: list[Trial]) -> str:
     rows = load_rows(args.out_dir, trials)
     out = Path(args.out_dir)
@@ -467,6 +501,9 @@ def report(args: Args, trials: list[Trial]) -> str:
     table = markdown_table(rows, trials, args.out_dir)
     print(table)
     print("\n".join(verdicts(rows, trials)))
+    kept = gain_kept_table(rows, trials)
+    (out / "gain_kept.md").write_text(kept + "\n")
+    print(kept)
     return table
 
 

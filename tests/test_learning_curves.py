@@ -64,3 +64,15 @@ def test_smoke_grid_reports_failures_and_resumes(tmp_path, monkeypatch, capsys):
     assert rerun["failures"] == [] and rerun["table"] == out["table"]
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
     assert read_rows(tmp_path / "out" / "learning_curves.csv")[1] == rows
+
+    # the gain-kept table: one row per MPC method and seed, read back from the same trials
+    kept = (tmp_path / "out" / "gain_kept.md").read_text().splitlines()
+    assert len(kept) == 2 + 2 and all("| linear_system | MPC-" in line for line in kept[2:])
+
+
+def test_gain_kept():
+    # untrained −10, best −4 (gain 6), final −5.2: 80 % of the gain kept
+    assert abs(lc.gain_kept(-10.0, -4.0, -5.2) - 0.8) < 1e-12
+    assert lc.gain_kept(-10.0, -4.0, -11.0) < 0  # worse than untrained
+    assert lc.gain_kept(-10.0, -10.0, -10.0) == 1.0  # never improved, ends equal
+    assert lc.gain_kept(-10.0, -12.0, -12.0) == -float("inf")  # never improved, ends worse
