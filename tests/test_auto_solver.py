@@ -71,6 +71,15 @@ def test_is_qp_tells_affine_quadratic_from_nonlinear():
     assert choose_solver(small_ocp(dynamics=nonlinear, N=100))[0] == "sqp_hpipm_direct"
 
 
+@pytest.mark.parametrize("task", sorted(EXPECTED))
+def test_is_qp_agrees_with_the_kkt_systems_constant_blocks(task):
+    """Two views of "a QP at fixed θ": is_qp on the OCP (choose_solver) and the transcription's
+    constant Hessian and Jacobian blocks (_StageKKT.blocks_constant, which the KKT caches use)."""
+    mpc = envs.make_mpc(task)
+    for kind in ("V", "Q"):
+        assert mpc._problems[kind].stage_kkt(False).blocks_constant == is_qp(mpc.ocp), (task, kind)
+
+
 def test_auto_is_mpcs_default_and_bad_names_list_it():
     assert MPC(small_ocp(), {"th": 0.5}).solver == "sqp_hpipm"
     with pytest.raises(ValueError, match="known solvers: auto, ipopt"):
