@@ -263,7 +263,7 @@ def start_ray(args: Args) -> None:
                  log_to_driver=False)
     else:  # the code travels to the cluster; the curves come back as the tasks' results
         ray.init(address=args.address, runtime_env={
-            "env_vars": THREAD_VARS, "working_dir": str(ROOT), "excludes": ["runs/", ".git/", "benchmarks/results/"]})
+            "env_vars": THREAD_VARS, "working_dir": str(ROOT), "excludes": ["runs/", ".git/", ".venv", "benchmarks/results/"]})
 
 
 def run_grid(args: Args, trials: list[Trial]) -> list[dict]:
