@@ -163,8 +163,8 @@ HUNG_RUN = '''
 import glob, os, sys, time
 sys.path.insert(0, {repo!r})
 import tyro
-import mpc_core, mpc_td3
-real_loop = mpc_core._guard_loop
+import mpc_core.parallel, mpc_td3
+real_loop = mpc_core.parallel._guard_loop
 
 def hanging_loop(conn, mpc):
     """A guard process whose solver calls never return once the run has written a checkpoint."""
@@ -178,7 +178,7 @@ def hanging_loop(conn, mpc):
         solvers[key] = hung
     real_loop(conn, mpc)
 
-mpc_core._guard_loop = hanging_loop
+mpc_core.parallel._guard_loop = hanging_loop  # _GuardProcess looks it up there
 sys.exit(130 if mpc_td3.main(tyro.cli(mpc_td3.Args)).get("interrupted") else 0)
 '''
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import mpc_core
-from mpc_core import MPC, ParametricOCP
+from mpc_core import MPC, ParametricOCP, compile_cache
 
 HAVE_COMPILER = mpc_core.c_compiler() is not None
 STATE = np.array([0.9, -0.3])
@@ -56,7 +56,7 @@ def test_cache_dir_default_and_override(monkeypatch, tmp_path):
     monkeypatch.delenv("XDG_CACHE_HOME")
     default = mpc_core.cache_dir()
     assert default == os.path.join(os.path.expanduser("~"), ".cache", "mpc-rl")
-    repo = os.path.dirname(os.path.abspath(mpc_core.__file__))
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(mpc_core.__file__)))  # mpc_core/__init__.py
     assert not os.path.abspath(default).startswith(repo + os.sep)  # never inside the repo
     monkeypatch.setenv(mpc_core.CACHE_DIR_ENV, str(tmp_path / "mine"))
     assert mpc_core.cache_dir() == str(tmp_path / "mine")
@@ -110,8 +110,8 @@ def test_compiled_function_equals_vm_and_recovers_damaged_entry(cache):
         pytest.skip("needs a C compiler")
     x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 2)
     expr = [ca.sin(x) * p[0] + ca.exp(-x**2) * p[1], ca.jacobian(ca.sumsqr(x) * ca.cos(p[0]), x)]
-    vm = mpc_core._stage_function("cache_probe", [x, p], expr, False)
-    compiled = mpc_core._stage_function("cache_probe", [x, p], expr, True)
+    vm = compile_cache._stage_function("cache_probe", [x, p], expr, False)
+    compiled = compile_cache._stage_function("cache_probe", [x, p], expr, True)
     rng = np.random.default_rng(0)
     for _ in range(5):
         args = [rng.standard_normal(3), rng.standard_normal(2)]
@@ -119,18 +119,18 @@ def test_compiled_function_equals_vm_and_recovers_damaged_entry(cache):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14)
     # A damaged entry (never loaded in this process: dlopen would reuse a loaded one) is recompiled.
     damaged = ca.Function("cache_probe_2", [x, p], expr)
-    path, _ = mpc_core._cache_entry(damaged, mpc_core.c_compiler())
+    path, _ = compile_cache._cache_entry(damaged, compile_cache.c_compiler())
     with open(path, "wb") as f:
         f.write(b"not a shared library")
     n = mpc_core.compile_stats()["compiled"]
-    again = mpc_core._stage_function("cache_probe_2", [x, p], expr, True)
+    again = compile_cache._stage_function("cache_probe_2", [x, p], expr, True)
     assert mpc_core.compile_stats()["compiled"] == n + 1
     np.testing.assert_allclose(np.asarray(again(*args)[0]), np.asarray(vm(*args)[0]), rtol=1e-12)
 
 
 def test_no_compiler_one_warning_and_vm_results(cache, monkeypatch):
-    monkeypatch.setattr(mpc_core, "c_compiler", lambda: None)
-    monkeypatch.setattr(mpc_core, "_NO_COMPILER_WARNED", False)
+    monkeypatch.setattr(compile_cache, "c_compiler", lambda: None)  # the module whose functions call it
+    monkeypatch.setattr(compile_cache, "_NO_COMPILER_WARNED", False)
     reference = MPC(tiny_ocp(), THETA0, solver="ipopt", tol=1e-10, jit=False)
     sol = reference.solve(STATE)
     expected = results(reference, sol)

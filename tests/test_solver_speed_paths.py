@@ -11,6 +11,7 @@
 import casadi as ca
 import numpy as np
 import pytest
+import scipy.sparse.linalg as spla
 import torch
 
 import envs
@@ -201,7 +202,7 @@ def test_banded_lu_solves_the_kkt_system_as_superlu(task, cold_linear_batch):
         K, lu, regularized = stages.factorization(blocks, kkt.mask)
         assert K is None and not regularized  # the banded path
         rhs = rng.standard_normal((stages.n, 2))
-        reference = mpc_core.spla.splu(stages.matrix(blocks, kkt.mask)).solve(rhs)
+        reference = spla.splu(stages.matrix(blocks, kkt.mask)).solve(rhs)
         np.testing.assert_allclose(lu.solve(rhs), reference, rtol=1e-9, atol=1e-9 * np.abs(reference).max())
     if task != "chain_mass":
         assert any(sol._kkt.riccati_singular for sol in sols)
