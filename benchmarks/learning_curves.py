@@ -259,7 +259,9 @@ def start_ray(args: Args) -> None:
         # Ray starts its workers at nice 15; a trial should get the CPU share of a script run (and
         # comparable wall times) on a machine shared with other jobs
         os.environ.setdefault("RAY_worker_niceness", str(WORKER_NICENESS))
-        ray.init(num_cpus=args.num_cpus, include_dashboard=False, runtime_env={"env_vars": THREAD_VARS},
+        # address="local": a new local instance even when `ray start` runs a cluster on this machine
+        # (ray.init would join that cluster and refuse num_cpus)
+        ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, runtime_env={"env_vars": THREAD_VARS},
                  log_to_driver=False)
     else:  # the code travels to the cluster; the curves come back as the tasks' results
         ray.init(address=args.address, runtime_env={
