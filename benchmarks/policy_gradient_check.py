@@ -132,7 +132,8 @@ def _evaluate_at(raw: np.ndarray) -> float:
     return episodes(actor, env, range(FD_SEED, FD_SEED + EVAL_EPISODES), run_args.gamma, run_args.reward_scale)[0]
 
 
-def check(task: str, step: int, path: str, theta_lr: float) -> dict:
+def load_checkpoint(path: str):
+    """(actor, qf1, replay buffer, run args, env) of a kept checkpoint of mpc_td3.py."""
     checkpoint = torch.load(path, weights_only=True)
     run_args = mpc_td3.with_task_defaults(mpc_td3.saved_args(checkpoint, resume=None, eval_model=None))
     env = mpc_td3.make_env(run_args)
@@ -144,6 +145,27 @@ def check(task: str, step: int, path: str, theta_lr: float) -> dict:
     rb = ReplayBuffer(state["replay_buffer"]["obs"].shape[0], env.observation_space.shape[0],
                       env.action_space.shape[0], actor.layer.mpc)
     rb.load_state_dict(state["replay_buffer"])
+    return actor, qf1, rb, run_args, env
+
+
+def fd_gradient(actor, env, run_args) -> tuple[np.ndarray, float]:
+    """(∇J in raw θ by central differences, J) of the mean return of EVAL_EPISODES deterministic
+    episodes on env seeds FD_SEED, ..., evaluated on PROCESSES forked processes."""
+    raw = actor.theta_raw.detach().numpy().copy()
+    positive = actor.positive.numpy()
+    h = np.where(positive, FD_STEP, np.maximum(FD_STEP * np.abs(raw), FD_STEP_MIN))
+    points = [raw] + [raw + sign * h[i] * np.eye(raw.size)[i] for i in range(raw.size) for sign in (1, -1)]
+    _ACTOR.update(actor=actor, env=env, args=run_args)
+    context = multiprocessing.get_context("fork")
+    with concurrent.futures.ProcessPoolExecutor(PROCESSES, mp_context=context) as pool:
+        values = list(pool.map(_evaluate_at, points))
+    actor.theta_raw.data.copy_(torch.as_tensor(raw))
+    return np.array([(values[1 + 2 * i] - values[2 + 2 * i]) / (2 * h[i]) for i in range(raw.size)]), values[0]
+
+
+def check(task: str, step: int, path: str, theta_lr: float) -> dict:
+    actor, qf1, rb, run_args, env = load_checkpoint(path)
+    state = torch.load(path, weights_only=True)["resume"]
     rng = np.random.default_rng(step)
 
     g_dpg = torch.zeros_like(actor.theta_raw)
@@ -161,16 +183,7 @@ def check(task: str, step: int, path: str, theta_lr: float) -> dict:
         m_hat, v_hat = moments["exp_avg"] / (1 - beta1 ** t), moments["exp_avg_sq"] / (1 - beta2 ** t)
         d_adam = -m_hat / (v_hat.sqrt() + group["eps"])  # the step / lr (m: the averaged gradients of −Q1)
 
-    raw = actor.theta_raw.detach().numpy().copy()
-    positive = actor.positive.numpy()
-    h = np.where(positive, FD_STEP, np.maximum(FD_STEP * np.abs(raw), FD_STEP_MIN))
-    points = [raw] + [raw + sign * h[i] * np.eye(raw.size)[i] for i in range(raw.size) for sign in (1, -1)]
-    _ACTOR.update(actor=actor, env=env, args=run_args)
-    context = multiprocessing.get_context("fork")
-    with concurrent.futures.ProcessPoolExecutor(PROCESSES, mp_context=context) as pool:
-        values = list(pool.map(_evaluate_at, points))
-    actor.theta_raw.data.copy_(torch.as_tensor(raw))
-    g_fd = np.array([(values[1 + 2 * i] - values[2 + 2 * i]) / (2 * h[i]) for i in range(raw.size)])
+    g_fd, _ = fd_gradient(actor, env, run_args)
 
     j0, samples = episodes(actor, env, range(FD_SEED, FD_SEED + EVAL_EPISODES), run_args.gamma, run_args.reward_scale)
     obs = torch.as_tensor(np.stack([o for o, _ in samples]), dtype=torch.float32)
