@@ -113,8 +113,8 @@ class Args:
     (None: the task's RL_DEFAULTS.theta_lr_decay). The critic's policy gradient turns against the
     evaluation return after the first few hundred actor updates (benchmarks/policy_gradient_check.py);
     measured on linear_system, seeds 1-3: final evaluation -8.7, -9.0, -8.0 with it, -21.6, -15.0, -13.1 without"""
-    buffer_size: int = int(1e6)
-    """the replay memory buffer size"""
+    buffer_size: int | None = None
+    """the replay memory buffer size (None: the task's RL_DEFAULTS.buffer_size, 1e6 except linear_system's 400)"""
     gamma: float | None = None
     """the discount factor gamma per env step (None: the task's RL_DEFAULTS.gamma)"""
     tau: float = 0.005
@@ -154,7 +154,7 @@ def with_task_defaults(args: Args) -> Args:
     task = envs.rl_defaults(args.env)
     defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
                 "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
-                "theta_lr_decay": task.theta_lr_decay}
+                "theta_lr_decay": task.theta_lr_decay, "buffer_size": task.buffer_size}
     return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
 
 
@@ -425,7 +425,7 @@ def validate(args: Args):
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
         ("--learning-rate", args.learning_rate > 0, "> 0"),
         ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
-        ("--buffer-size", args.buffer_size >= 1, "≥ 1"),
+        ("--buffer-size", args.buffer_size is None or args.buffer_size >= 1, "≥ 1"),
         ("--gamma", args.gamma is None or 0 <= args.gamma <= 1, "in [0, 1]"),
         ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
         ("--batch-size", args.batch_size >= 1, "≥ 1"),

@@ -456,6 +456,9 @@ def unpack_buffer(packed: dict, buffer: deque) -> None:
 def validate(args: Args) -> None:
     """Checks the arguments before anything is created: exits with one line naming the first bad
     argument and its allowed range. Warns (one line) when replay never reaches learning_starts."""
+    if args.env in envs.TASKS and envs.rl_defaults(args.env).q_learning is None:
+        raise SystemExit(f"error: --env {args.env}: Q-learning is not offered for this task (envs/{args.env}.py, "
+                         f"RL_DEFAULTS.q_learning says why); offered: {', '.join(TaskName.__args__)}")
     checks = [
         ("--seed", args.seed >= 0, "≥ 0"),
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),

@@ -177,5 +177,8 @@ RL_DEFAULTS = TaskDefaults(
     # 1 s of prediction swings up as well as 2 s at 60 % of the time (seeds 1-5: return −18.80 ± 0.31
     # vs −18.99 ± 0.35, 0.72 vs 1.25 s per episode; benchmarks/cartpole_untrained.py --horizon 20 / 40)
     horizon=20,
-    q_learning=QLearningDefaults(horizon=20, learning_rate=1e-5, learn=("m", "l")),
+    # α = 1e-2: at 1e-5 m and l did not move in 30 episodes (final evaluation 17.6969 vs the initial θ's 17.6977).
+    # mpc_q_learning.py --env cartpole --seed S, final evaluation against the initial θ on the same held-out
+    # episode, seeds 1-3: 17.651 vs 17.698, 17.713 vs 17.788, 17.670 vs 17.726 (-0.3 to -0.4 %); l 0.8 -> 0.835
+    q_learning=QLearningDefaults(horizon=20, learning_rate=1e-2, learn=("m", "l")),
 )

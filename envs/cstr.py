@@ -226,5 +226,9 @@ RL_DEFAULTS = TaskDefaults(
     theta_lr_decay=True,
     total_timesteps=3000,  # 30 episodes
     horizon=20,
-    q_learning=QLearningDefaults(horizon=20, learning_rate=1e-5, learn=("E_R", "heat_of_reaction")),
+    # Q-learning is not offered: its MPC violates the temperature bound at ~95 of 100 steps per episode under
+    # the initial θ, and the TD updates of the model parameters are negligible: mpc_q_learning.py with
+    # learn=("E_R", "heat_of_reaction"), seed 1, 30 episodes, α = 1e-5 and 1e-3 alike: E/R and −ΔH unchanged to
+    # 4 digits, final evaluation 138.99 against the initial θ's 136.45 on the same held-out episode (worse)
+    q_learning=None,
 )

@@ -261,6 +261,10 @@ RL_DEFAULTS = TaskDefaults(
     # keep TD3 from degrading the MPC (−12.56 → −32.7 at γ = 0.99, −33.8 at γ = 0.9, seeds 1, 2);
     # the cause is open (README: TD3 on hvac and cartpole)
     gamma=0.99,
-    q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1e-4, learn=("backoff",),
+    # α = 1: at α = 1e-4 the back-off moved 1.5e-5 K in 30 episodes and
+    # the final evaluation equalled the initial θ's (5.2934 vs 5.2935). mpc_q_learning.py --env hvac --seed S,
+    # final evaluation against the initial θ on the same held-out day, seeds 1-3: 5.185 vs 5.294, 4.912 vs
+    # 5.023, 5.371 vs 5.485 (-2 % each), back-off -0.15 K, no comfort violation in any episode
+    q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1.0, learn=("backoff",),
                                  episode_length=STEPS_PER_DAY),
 )

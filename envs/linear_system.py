@@ -161,6 +161,11 @@ RL_DEFAULTS = TaskDefaults(
     # benchmarks/policy_gradient_check.py): a decaying step keeps the gain. mpc_td3.py, seeds 1-3,
     # final evaluation: -8.7, -9.0, -8.0 with the decay, -21.6, -15.0, -13.1 without (untrained -74.4)
     theta_lr_decay=True,
+    # the 400 newest transitions (4 episodes): the critic lags θ (benchmarks/critic_refit_check.py) and forgets
+    # the older policies' transitions sooner. mpc_td3.py --seed S, final evaluation, seeds 1-5: -7.00, -7.02,
+    # -7.28, -6.99, -7.81 with it, -8.56, -8.95, -8.43, -8.43, -8.93 with 1e6 (untrained -77.07); mpc_ddpg.py:
+    # -7.19, -6.65, -6.92, -6.30, -7.04 with it, -8.85, -8.77, -8.01, -7.36, -8.47 with 1e6
+    buffer_size=400,
     total_timesteps=3000,
     horizon=10,
     q_learning=QLearningDefaults(

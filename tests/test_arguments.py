@@ -127,7 +127,9 @@ def help_text(script) -> str:
 def test_help_offers_every_task_and_the_code_names_none(script, capsys):
     help_text(script)
     out = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
-    assert "{" + ",".join(envs.TASKS) + "}" in out, out  # --env's choices: every registered task
+    # --env's choices: every registered task (mpc_q_learning.py: those whose RL_DEFAULTS.q_learning offer it)
+    offered = [t for t in envs.TASKS if script.__name__ != "mpc_q_learning" or envs.rl_defaults(t).q_learning is not None]
+    assert "{" + ",".join(offered) + "}" in out, out
     code = re.sub(r'""".*?"""', "", Path(script.__file__).read_text(), flags=re.S)  # docstrings out
     lines = [line.split("#")[0] for line in code.splitlines()]  # comments out
     in_code = [line.strip() for line in lines if re.search("|".join(envs.TASKS), line)]

@@ -117,7 +117,14 @@ def test_td3_ddpg_train_the_mpc_actor_on_the_new_tasks(script, task, tmp_path, m
     assert evaluation["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
 
 
-@pytest.mark.parametrize("task", TASKS)
+def test_q_learning_refuses_a_task_that_does_not_offer_it(tmp_path):
+    """cstr's RL_DEFAULTS.q_learning is None (measured: it does not learn there): a clear one-line error."""
+    assert envs.rl_defaults("cstr").q_learning is None
+    with pytest.raises(SystemExit, match="--env cstr: Q-learning is not offered"):
+        mpc_q_learning.main(mpc_q_learning.Args(env="cstr", total_episodes=1, runs_dir=str(tmp_path)))
+
+
+@pytest.mark.parametrize("task", [t for t in TASKS if envs.rl_defaults(t).q_learning is not None])
 def test_q_learning_runs_on_every_task(task, tmp_path):
     q = envs.rl_defaults(task).q_learning
     # hvac's first 6 steps cost nothing (no heating needed), so their TD errors and θ's update are 0

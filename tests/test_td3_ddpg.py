@@ -17,6 +17,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+import envs
 import mpc_ddpg
 import mpc_td3
 from mpc_core import MPCLayer
@@ -282,3 +283,13 @@ def test_theta_lr_decay_reaches_zero_at_the_budget(script, tmp_path, monkeypatch
     lr = saved["resume"]["optimizers"]["actor_optimizer"]["param_groups"][0]["lr"]
     assert lr == pytest.approx(1e-3 * (1 - 58 / 60), rel=1e-12)
     assert max(abs(decayed["theta"][n] - decayed["theta_initial"][n]) for n in decayed["theta"]) > 0  # θ moved
+
+
+def test_the_replay_buffer_size_is_a_task_default():
+    """linear_system keeps the 400 newest transitions (RL_DEFAULTS.buffer_size, measured in envs/linear_system.py);
+    the other tasks 1e6; --buffer-size overrides; the run's buffer has that size."""
+    for script in (mpc_td3, mpc_ddpg):
+        assert script.with_task_defaults(script.Args(env="linear_system")).buffer_size == 400
+        assert script.with_task_defaults(script.Args(env="chain_mass")).buffer_size == 1_000_000
+        assert script.with_task_defaults(script.Args(env="linear_system", buffer_size=50)).buffer_size == 50
+    assert envs.rl_defaults("linear_system").buffer_size == 400
