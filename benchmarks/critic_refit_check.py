@@ -42,7 +42,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import write_csv  # noqa: E402
-from benchmarks.policy_gradient_check import Args as CheckArgs, fd_gradient, load_checkpoint, train_with_checkpoints  # noqa: E402
+from benchmarks.policy_gradient_check import Args as CheckArgs, cos, fd_gradient, load_checkpoint, train_with_checkpoints  # noqa: E402
 import mpc_td3  # noqa: E402
 
 COLUMNS = ("task", "seed", "step", "eval_return", "norm_g_fd", "cos_ckpt", "cos_continue_short", "cos_continue",
@@ -154,7 +154,7 @@ def fresh_data(actor, env, run_args, rng: np.random.Generator) -> dict:
 
 
 def check(task: str, step: int, path: str) -> dict:
-    actor, qf1, rb, run_args, env = load_checkpoint(path)
+    actor, qf1, rb, run_args, env, state = load_checkpoint(path)
     rng = np.random.default_rng(step)
     n = rb.buffer_size if rb.full else rb.pos
     order = (rb.pos - 1 - np.arange(n)) % rb.buffer_size  # newest first
@@ -162,9 +162,6 @@ def check(task: str, step: int, path: str) -> dict:
     states = rb.obs[recent]
 
     g_fd, j0 = fd_gradient(actor, env, run_args)
-
-    def cos(a, b):
-        return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-300))
 
     rows = np.sort(order)
     next_actions = policy_actions(actor, rb.next_obs[rows], rb.warm_starts("next_sol", rows)).numpy()
@@ -177,7 +174,7 @@ def check(task: str, step: int, path: str) -> dict:
 
     result = {"task": task, "seed": run_args.seed, "step": step, "eval_return": j0, "norm_g_fd": float(np.linalg.norm(g_fd)),
               "cos_ckpt": cos(dpg(actor, qf1, states), g_fd)}
-    networks = torch.load(path, weights_only=True)["resume"]["networks"]
+    networks = state["networks"]
     for name, steps in (("continue_short", CONTINUE_SHORT), ("continue", REFIT_STEPS)):
         qf, _ = refit_critic(env, run_args, buffer, rng, start=networks, steps=steps, batch=run_args.batch_size)
         result[f"cos_{name}"] = cos(dpg(actor, qf, states), g_fd)

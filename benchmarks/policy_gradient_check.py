@@ -132,8 +132,14 @@ def _evaluate_at(raw: np.ndarray) -> float:
     return episodes(actor, env, range(FD_SEED, FD_SEED + EVAL_EPISODES), run_args.gamma, run_args.reward_scale)[0]
 
 
+def cos(a, b) -> float:
+    """Cosine of the angle between two vectors (0 if one is 0)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-300))
+
+
 def load_checkpoint(path: str):
-    """(actor, qf1, replay buffer, run args, env) of a kept checkpoint of mpc_td3.py."""
+    """(actor, qf1, replay buffer, run args, env, training state) of a kept checkpoint of mpc_td3.py."""
     checkpoint = torch.load(path, weights_only=True)
     run_args = mpc_td3.with_task_defaults(mpc_td3.saved_args(checkpoint, resume=None, eval_model=None))
     env = mpc_td3.make_env(run_args)
@@ -145,7 +151,7 @@ def load_checkpoint(path: str):
     rb = ReplayBuffer(state["replay_buffer"]["obs"].shape[0], env.observation_space.shape[0],
                       env.action_space.shape[0], actor.layer.mpc)
     rb.load_state_dict(state["replay_buffer"])
-    return actor, qf1, rb, run_args, env
+    return actor, qf1, rb, run_args, env, state
 
 
 def fd_gradient(actor, env, run_args) -> tuple[np.ndarray, float]:
@@ -164,8 +170,7 @@ def fd_gradient(actor, env, run_args) -> tuple[np.ndarray, float]:
 
 
 def check(task: str, step: int, path: str, theta_lr: float) -> dict:
-    actor, qf1, rb, run_args, env = load_checkpoint(path)
-    state = torch.load(path, weights_only=True)["resume"]
+    actor, qf1, rb, run_args, env, state = load_checkpoint(path)
     rng = np.random.default_rng(step)
 
     g_dpg = torch.zeros_like(actor.theta_raw)
@@ -190,10 +195,6 @@ def check(task: str, step: int, path: str, theta_lr: float) -> dict:
     to_go = np.array([g for _, g in samples])
     with torch.no_grad():
         q = qf1(obs, actor(obs)).view(-1).double().numpy()
-
-    def cos(a, b):
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-300))
 
     d = d_adam.detach().numpy()
     return {"task": task, "seed": run_args.seed, "step": step, "theta_lr": theta_lr, "eval_return": j0,
