@@ -9,75 +9,21 @@ L is a COST and the MPC minimizes it, so the TD error and the semi-gradient step
 with L the env's cost of the step (L(s, a), or L(s+, a) with the env option cost_at_successor=True).
 ∇θQ is the gradient of the Lagrangian at the Q-solution (no extra solve, no finite differences).
 
-The defaults are the paper's case study with the paper's stated settings: env linear_system,
-N = 40, γ = 0.9 (the same γ in the MPC and in δ), θ = (V0, b, f, A, B) from their initial
-values, 30 episodes × 100 steps, α = 1e-4, no exploration, one update per episode with the mean
-of δ ∇θQ over its steps. The env's cost is the one of the authors' code that made the paper's
-figures (the paper's text does not state the true system's cost; envs/linear_system.py): a
-violation costs 100 per violated side (env option violation_cost=indicator), charged at the state
-after the step, L(s+, a) (cost_at_successor=True; δ then uses that L): linear_system's
-RL_DEFAULTS.q_learning.env_options, overridden by --env-kwargs.
-The MPC is a QP, solved by the task's solver, sqp_hpipm (RL_DEFAULTS.q_learning.solver: one SQP
-iteration, HPIPM's Riccati recursion); without exploration Q(s, a) is read off the V-solution at s
-(MPC.solve does it when the Q warm start is the V-solution), so a step costs one V-solve and one ∇θQ (benchmarks/training_speed.py).
-Measured with the defaults, seeds 1-5 (4-7 s each, shared 2-core machine): violating steps per episode
-    seed 1: 45, 48, then 0          seed 2: 41, 27, then 0          seed 3: 41, 49, 3, then 0
-    seed 4: 33, 35, 3, 4, 0, 2, then 0                              seed 5: 34, 38, then 0
-none in episodes 6-29 nor in the final evaluation; b_0 → -0.092, -0.068, -0.070, -0.068, -0.086
-(the disturbance mean is -0.05; the paper: b "slightly exceeds" it); episode cost 3309-4509 →
-4.9-7.7 (episode 29); f → f_0 0.002-0.003, f_1 0.004-0.005, f_2 -0.003 to -0.006.
-These runs are sensitive to the solver's tolerance: the plant is open-loop unstable and the
-indicator cost is discontinuous, so residuals of 1e-8 grow to ~1e-4 in u within an episode and
-decide whether a state just at its bound (|x_0| ~ 1e-5) counts as a violation (100). With IPOPT (the former default, tol 1e-8; --solver ipopt still reproduces
-that run, θ within 2e-6, Q read off the V-solution included), seed 1 gives 46, 49, then 0 and b_0
-→ -0.095; IPOPT at tol 1e-12 without bound relaxation, the closest to the exact QP solution,
-gives 45, 46, then 0 and b_0 → -0.099; the three θ trajectories differ by up to 7e-3. Even a
-round-off change moves them: mpc_core's compiled constraint Jacobians (the same derivatives) turned
-seed 3 from 41, 49, 5, 0, 0, 1, 0, 0, 1, ... (three more single violating steps up to episode 23) into
-41, 49, 3, then 0.
-Deviations from the paper, measured:
-    - the cost of the true system is the authors' code's, not the paper's text. With
-      ½·wᵀ·violation (--env-kwargs violation_cost=penalty cost_at_successor=False) the paper's settings do
-      not learn (seed 1: 31-50 violating steps in every episode, b_0 = -0.0019 after 30
-      episodes, cost 81.9 → 81.0): the first update direction mean(δ ∇θQ) has norm 2.8 and
-      moves b_0 by +1.9e-4, the wrong way; with the indicator its norm is 261 (b_0: -0.013).
-      With the indicator charged at s, L(s, a) as the paper's MDP reads (--env-kwargs cost_at_successor=False),
-      the violations also go after two updates (seeds 1-5: 45/18, 40/10, 40/19, 33/14, 33/20 in
-      episodes 0/1, then 0), but the first update is larger (norm 580, b_0: -0.038), b_0
-      overshoots to -0.099 to -0.166 and the episode cost plateaus at 11-40: each violation is
-      then charged to a step whose action could no longer avoid it.
-    - θ settles after the 2-5 updates that see violations, not after ~20 episodes: once no
-      step violates, α = 1e-4 moves θ by at most 1.3e-4 in 28 episodes (seeds 1, 2, 5), so
-      where b_0 ends depends on the seed through the size of those first updates.
-    - f ends at 2-6e-3 and b_1 at +0.018 to +0.028, outside the paper's plotted ranges
-      (f ∈ [-0.001, 0.003], b ∈ [-0.1, 0.01]). The authors' script passes a disturbance
-      U[-0.1, 0.1] instead of the paper's U[-0.1, 0]; with that (and L(s, a)), 3 seeds (measured
-      with IPOPT): f ≈ 1e-3, b_0 ≈ -0.06, 9-17 violating steps in episode 0 only. The env keeps
-      the paper's.
-    - CasADi's SQP with HPIPM instead of acados (whose QP solver is HPIPM too), and the authors'
-      code's small differences (V0 starts at 1e-3, the mean over 98 of the 100 transitions) were
-      not measured.
-The variant that learns with the paper's continuous penalty (the former defaults):
-    --env-kwargs violation_cost=penalty cost_at_successor=False --learning-rate 2e-2 --anneal-lr
-    --max-grad-norm 1 --exploration-noise 0.3
-α annealed linearly towards 0 (α_e = α (1 - e/30)), each update direction clipped to norm 1
-(most updates of the episodes with violations, norms up to 40), Gaussian exploration noise of std
-0.3 decaying to 0 at episode 20. Measured, seeds 1-5: cost 84-111 → 6.1-7.7, no violating step
-in episodes 12-29, b_0 → -0.070 to -0.082. Near its fixed point (constant α, measured with
-IPOPT: b_0 ≈ -0.055 to -0.06) about 0.1-0.3 steps per episode violate x_0 ≥ 0 by less than 0.005, which under the
-continuous penalty costs less than backing off further; exploration drives b_0 to the
-conservative side and annealing α keeps it there, so there the zero-violation result rests on
-the schedule, not on convergence.
+The defaults are the paper's case study with its stated settings (env linear_system, N = 40,
+γ = 0.9, θ = (V0, b, f, A, B), 30 episodes × 100 steps, α = 1e-4, no exploration, one update per
+episode with the mean of δ ∇θQ) and the true-system cost of the authors' code (the task's
+RL_DEFAULTS.q_learning.env_options, overridden by --env-kwargs). Any task whose RL_DEFAULTS.q_learning
+is set runs with --env. Without exploration Q(s, a) is read off the V-solution at s, so a step costs
+one V-solve and one ∇θQ.
 
-Figure data go to runs/{run_name}/episodes/episode_{i}.csv and runs/{run_name}/training.csv;
-`--plot` draws them as PNG. Row i of training.csv holds the θ episode i started with, its
-cost and the number of steps with a constraint violation; the extra last row (episode =
-total_episodes) is the final evaluation of the learned θ (no learning, no noise, fixed seed),
-as episode_30 in the paper's figures; episodes/initial_evaluation.csv is the initial θ on that
-same episode (its own env, so the training is unchanged), the "before" of the episodes figure.
+Outputs: runs/{run_name}/episodes/episode_{i}.csv, runs/{run_name}/training.csv (row i: the θ
+episode i started with, its cost and violating steps; the last row: the final evaluation of the
+learned θ), episodes/initial_evaluation.csv (the initial θ on that evaluation episode) and, with
+--plot, the paper's two figures as PNG. Each episode's end rewrites the checkpoint; SIGINT/SIGTERM
+stop after the current episode (exit 130) and --resume continues to the uninterrupted run's result.
 
     python mpc_q_learning.py --plot                         # the paper's case study
-    python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the README's figures (seed 1)
+    python mpc_q_learning.py --plot --plot-dir docs/q_learning   # the figures of docs/q_learning.md (seed 1)
     python mpc_q_learning.py --env-kwargs cost_at_successor=False      # L(s, a), as the paper's MDP reads
     python mpc_q_learning.py --env-kwargs violation_cost=penalty cost_at_successor=False --learning-rate 2e-2 \
         --anneal-lr --max-grad-norm 1 --exploration-noise 0.3   # continuous penalty, tuned
@@ -86,10 +32,8 @@ same episode (its own env, so the training is unchanged), the "before" of the ep
     python mpc_q_learning.py --load-model runs/<run>/mpc_q_learning.cleanrl_model --total-episodes 0
     python mpc_q_learning.py --resume runs/<run>      # continue an interrupted run (Ctrl-C, SIGTERM)
 
-Each episode's end rewrites runs/{run_name}/checkpoint.cleanrl_model (θ and the training state:
-replay buffer with its MPC solutions, warm start, RNG states, env's np_random, rows so far);
-SIGINT/SIGTERM stop the run after the current episode, write the checkpoint and the outputs
-so far and exit with 130; --resume continues to the result of the uninterrupted run.
+Results (seeds 1-5, the deviations from the paper, the variants, the other tasks) and the figures:
+docs/q_learning.md.
 """
 
 import os
