@@ -1,7 +1,11 @@
-"""The README's ```python blocks run verbatim from the repository root, and the defaults it quotes
-are the scripts' defaults (--help)."""
+"""The README's ```python blocks run verbatim from the repository root, the defaults it quotes are
+the scripts' defaults (--help), its results table is the committed CSV's, and every relative link of
+the README and the docs resolves."""
 
+import csv
 import re
+import statistics
+import unicodedata
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +18,7 @@ import mpc_td3
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+DOCS = ["README.md", "envs/README.md", "benchmarks/README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))]
 BLOCKS = re.findall(r"^```python\n(.*?)^```", README, re.S | re.M)
 
 
@@ -57,3 +62,133 @@ def test_readme_quotes_the_scripts_defaults():
     assert q.horizon == int(m.group(1))
     assert args.gamma == float(m.group(2)) and q.learning_rate == float(m.group(3))
     assert f"{args.total_episodes} episodes × {q.episode_length} steps" in text
+
+
+# ---------------------------------------------------------------- the results table
+
+GRID_CSV = ROOT / "benchmarks/results/learning_curves_defaults/learning_curves.csv"
+RESULT_ROW = re.compile(r"^\| (linear_system|hvac|cartpole|chain_mass|cstr)\b[^|]* \| (.*?) \| (.*?) \| (.*?) \| (.*?) \|$", re.M)
+NUMBER = r"[−-]\d+(?:\.\d+)?"
+
+
+def results_rows(text: str) -> dict[str, tuple[str, str, str, str]]:
+    return {m.group(1): m.groups()[1:] for m in RESULT_ROW.finditer(text)}
+
+
+def num(text: str) -> float:
+    return float(text.replace("−", "-"))
+
+
+def close(quoted: str, value: float) -> bool:
+    """quoted (as printed) equals value to its printed digits, within one unit of its last digit."""
+    decimals = len(quoted.split(".")[1]) if "." in quoted else 0
+    return abs(num(quoted) - value) <= 1.0001 * 10.0**-decimals
+
+
+def grid() -> tuple[dict, dict]:
+    """From the committed grid: the untrained MPC's return per task and the final returns per (task, method) by seed."""
+    last, untrained = {}, {}
+    for row in csv.DictReader(GRID_CSV.open()):
+        key = (row["task"], row["method"], int(row["seed"]))
+        if row["step"] == "0":
+            untrained[row["task"]] = float(row["eval_return"])
+        if key not in last or int(row["step"]) > last[key][0]:
+            last[key] = (int(row["step"]), float(row["eval_return"]))
+    finals: dict = {}
+    for (task, method, seed), (_, value) in sorted(last.items()):
+        finals.setdefault((task, method), []).append(value)
+    return untrained, finals
+
+
+def check_final(cell: str, values: list[float], where: str, single: str = "every seed"):
+    """A cell is 'mean ± std', a list of per-seed values, or one value: the one every seed rounds to, or
+    (single="mean") the mean."""
+    numbers = re.findall(NUMBER, cell.split("(")[0])
+    if "±" in cell:
+        mean, std = re.search(rf"({NUMBER}) ± (\d+(?:\.\d+)?)", cell).groups()
+        assert close(mean, statistics.mean(values)), (where, cell, statistics.mean(values))
+        # the grid's tables give the population std; chain_mass's MPC-DDPG cell the sample std
+        assert close(std, statistics.pstdev(values)) or close(std, statistics.stdev(values)), (where, cell)
+    elif len(numbers) > 1:
+        assert len(numbers) == len(values) and all(close(q, v) for q, v in zip(numbers, values)), (where, cell, values)
+    elif single == "mean":
+        assert close(numbers[0], statistics.mean(values)), (where, cell, values)
+    else:
+        assert all(close(numbers[0], v) for v in values), (where, cell, values)
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/results.md"])
+def test_results_table_is_the_committed_grid(page):
+    rows = results_rows((ROOT / page).read_text())
+    assert sorted(rows) == sorted(["linear_system", "hvac", "cartpole", "chain_mass", "cstr"]), page
+    untrained, finals = grid()
+    for task, (cell_untrained, cell_td3, cell_ddpg, _) in rows.items():
+        assert close(re.match(NUMBER, cell_untrained).group(), untrained[task]), (page, task, cell_untrained)
+        if task == "linear_system":  # the buffer-400 runs, listed per seed in learning_at_default_budgets.md
+            budgets = (ROOT / "docs/learning_at_default_budgets.md").read_text()
+            for method, cell in (("MPC-TD3", cell_td3), ("MPC-DDPG", cell_ddpg)):
+                seeds = re.search(rf"^\| {method} \| 400 \(default now\) \| ([^|]+) \|", budgets, re.M).group(1)
+                check_final(cell, [num(v) for v in re.findall(NUMBER, seeds)], f"{page} {task} {method}", single="mean")
+            continue
+        check_final(cell_td3, finals[(task, "MPC-TD3")], f"{page} {task} MPC-TD3")
+        if cell_ddpg.strip() != "–":
+            check_final(cell_ddpg, finals[(task, "MPC-DDPG")], f"{page} {task} MPC-DDPG")
+        else:
+            assert (task, "MPC-DDPG") not in finals
+    assert results_rows(README) == rows, "the README's results table and docs/results.md's differ"
+
+
+def test_results_table_check_catches_a_wrong_number():
+    wrong = README.replace("−18.21 ± 0.07", "−18.31 ± 0.07")
+    untrained, finals = grid()
+    with pytest.raises(AssertionError):
+        check_final(results_rows(wrong)["cartpole"][1], finals[("cartpole", "MPC-TD3")], "cartpole")
+
+
+# ---------------------------------------------------------------- the docs' links and lists
+
+
+def anchor(heading: str) -> str:
+    """GitHub's anchor of a markdown heading."""
+    text = re.sub(r"[`*_]", lambda m: "_" if m.group() == "_" else "", heading.strip().lower())
+    text = "".join(c for c in text if c in " -_" or unicodedata.category(c)[0] in "LN")
+    return text.replace(" ", "-")
+
+
+def anchors(path: Path) -> set[str]:
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+    return {anchor(h) for h in re.findall(r"^#+ (.*)$", text, re.M)}
+
+
+@pytest.mark.parametrize("page", DOCS)
+def test_relative_links_resolve(page):
+    path = ROOT / page
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    assert links or page not in ("README.md", "docs/results.md"), page
+    for link in links:
+        if re.match(r"[a-z]+://", link):
+            continue
+        target, _, fragment = link.partition("#")
+        resolved = (path.parent / target).resolve() if target else path
+        assert resolved.exists(), f"{page}: {link}"
+        if fragment and resolved.suffix == ".md":
+            assert fragment in anchors(resolved), f"{page}: {link} (no such heading)"
+
+
+def test_benchmarks_readme_lists_every_benchmark_and_its_outputs_exist():
+    text = (ROOT / "benchmarks/README.md").read_text()
+    for script in sorted((ROOT / "benchmarks").glob("*.py")):
+        if script.name != "__init__.py":
+            assert f"`{script.name}`" in text, script.name
+    for name in set(re.findall(r"`([\w.]+\.(?:csv|png))`", text)) - {"critic_refit_check.csv", "policy_gradient_check_<task>.csv"}:
+        assert (ROOT / "benchmarks/results" / name).exists() or list((ROOT / "benchmarks/results").glob(f"*/{name}")), name
+
+
+def test_envs_readme_table_names_every_task():
+    import envs
+
+    text = (ROOT / "envs/README.md").read_text()
+    assert sorted(re.findall(r"^\| `(\w+)` \|", text, re.M)) == sorted(envs.TASKS)
+    for task in envs.TASKS:
+        assert re.search(rf"^### {task}: ", text, re.M), task
