@@ -119,7 +119,7 @@ from checkpointing import (load_saved, pack_solutions, release_signals, rng_stat
 from mpc_core import DEFAULT_TIME_LIMIT, MPC, Q_FROM_V, SOLVERS, Solution
 
 EVAL_SEED_OFFSET = 10_000  # the final evaluation episode resets the env with seed + this
-SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --load-model accepts only this script's
+SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 
 # the tasks that declare Q-learning defaults (envs/<task>.py RL_DEFAULTS.q_learning)
 TaskName = Literal[tuple(name for name in envs.TASKS if envs.rl_defaults(name).q_learning is not None)]
@@ -135,9 +135,8 @@ class Args:
     """the task (envs/; linear_system is the paper's case study); the options left at None take the
     task's defaults, envs/<task>.py RL_DEFAULTS.q_learning"""
     env_kwargs: tuple[str, ...] = ()
-    """task options key=value, given to the task's env and/or make_mpc, whichever takes them; they
-    override the task's Q-learning env options (RL_DEFAULTS.q_learning.env_options), e.g.
-    violation_cost=penalty cost_at_successor=False on linear_system (the paper's MDP as written)"""
+    """task options key=value for the task's env and/or make_mpc, over RL_DEFAULTS.q_learning.env_options
+    (e.g. violation_cost=penalty cost_at_successor=False on linear_system: the paper's MDP as written)"""
     horizon: int | None = None
     """MPC horizon N (None: the task's RL_DEFAULTS.q_learning.horizon)"""
     solver: Literal[("auto", *SOLVERS)] | None = None
@@ -179,11 +178,11 @@ class Args:
     """run one more episode with the learned θ and no learning (row total_episodes)"""
     save_model: bool = False
     """save θ (by name) to runs/{run_name}/{exp_name}.cleanrl_model"""
-    load_model: str | None = None
-    """start from the θ saved in this file (with --total-episodes 0: evaluate it)"""
+    eval_model: str | None = None
+    """start from the θ saved in this model file (with --total-episodes 0: only evaluate it)"""
     resume: str | None = None
-    """folder of an interrupted run (runs/<run>): continue it from its checkpoint (the end of its
-    last episode) with its saved arguments (the other options are ignored)"""
+    """continue the interrupted run in this folder (runs/<run>) from the end of its last episode, with
+    its saved arguments (the other options are ignored)"""
     plot: bool = False
     """draw the paper's two figures from the CSVs (PNG files in runs/{run_name}/)"""
     plot_dir: str | None = None
@@ -414,7 +413,7 @@ def plot_run(run_dir: str, hlines: dict[str, float] | None = None,
     return [episodes_png, training_png]
 
 
-def load_model(path: str, flag: str = "--load-model") -> dict:
+def load_model(path: str, flag: str = "--eval-model") -> dict:
     """A model saved by this script, read with torch.load(weights_only=True) (a pickle that would
     run code is rejected, not executed). Any other file exits with one line naming the problem."""
     saved = load_saved(path, flag, SCRIPT)
@@ -429,12 +428,14 @@ def load_checkpoint(run_dir: str) -> tuple[dict, "Args"]:
         raise SystemExit(f"error: --resume {run_dir}: no such run folder")
     checkpoint = load_model(os.path.join(run_dir, "checkpoint.cleanrl_model"), "--resume")
     saved = checkpoint.get("args") if isinstance(checkpoint.get("resume"), dict) else None
+    if isinstance(saved, dict) and "load_model" in saved:  # --eval-model's name before issue 26
+        saved = {("eval_model" if key == "load_model" else key): value for key, value in saved.items()}
     unknown = sorted(set(saved) - set(Args.__dataclass_fields__)) if isinstance(saved, dict) else None
     if unknown != []:
         raise SystemExit(f"error: --resume {run_dir}: a {SCRIPT}.py checkpoint of another version "
                          f"({'no training state' if unknown is None else f'unknown args {unknown}'})")
     args = Args(**{**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()},
-                   "resume": run_dir, "load_model": None})
+                   "resume": run_dir, "eval_model": None})
     return checkpoint, args
 
 
@@ -490,14 +491,66 @@ def validate(args: Args) -> None:
               f"--learning-starts {args.learning_starts}: with replay θ is never updated", file=sys.stderr)
 
 
-def main(args: Args, stop_after: int | None = None) -> dict:
+@dataclass
+class QLearningResult:
+    """What main() returns: the run's outcome, counts and timings (also of an interrupted run)."""
+
+    run_dir: str
+    """the run folder, {runs_dir}/{run_name}"""
+    outputs: dict[str, str]
+    """every file and folder the run wrote: what it is -> path (printed at the end)"""
+    interrupted: bool
+    """the run stopped (SIGINT/SIGTERM, or main's stop_after) before its last episode; --resume continues it"""
+    episodes: int
+    """episodes done (training episodes and the final evaluation)"""
+    training_rows: list[list]
+    """the rows of training.csv: [episode, *θ at its start, cost, violating steps] per episode"""
+    episode_costs: list[float]
+    """cost per episode (the summed stage costs L), the final evaluation's last"""
+    episode_violations: list[int]
+    """steps with a constraint violation per episode"""
+    theta: dict[str, float]
+    """the final θ by entry name"""
+    failures: int
+    """failed MPC solves"""
+    timeouts: int
+    """solves that reached --mpc-time-limit (within the failures)"""
+    nonfinite: int
+    """solves with a non-finite evaluation (within the failures)"""
+    degenerate_gradients: int
+    """∇θQ through a singular or ill-conditioned KKT system"""
+    skipped_updates: int
+    """transitions left out of an update because one of their solves failed"""
+    clipped_updates: int
+    """update directions clipped to --max-grad-norm"""
+    wall_time: float
+    """seconds since the run started, including the parts before a --resume"""
+    n_steps: int
+    """env steps (training and the final evaluation)"""
+    time_per_step: dict[str, float]
+    """seconds per env step: v_solve, q_solve, gradient (∇θQ) and the rest"""
+    overhead_ratio: float
+    """(gradient + rest) / (V- and Q-solves), of the wall time (nan without solves)"""
+    episode_times: list[float]
+    """seconds per episode of this process"""
+    episode_splits: list[dict]
+    """per episode of this process: its seconds of v_solve, q_solve, gradient and rest, and its steps"""
+    q_reused: int
+    """Q-solutions read off the V-solution at the same state (no solver call)"""
+    solver: str
+    """the MPC's solver"""
+    figures: list[str]
+    """the PNGs of --plot (and their copies in --plot-dir)"""
+
+
+def main(args: Args, stop_after: int | None = None) -> QLearningResult:
     """Trains (--resume: continues a run). stop_after: a test hook, the run stops after this many
     episodes of the run as on SIGINT."""
     validate(args)
     checkpoint = None
     if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's episode
         checkpoint, args = load_checkpoint(args.resume.rstrip("/"))
-    saved = load_model(args.load_model) if args.load_model else None  # before anything is created
+    saved = load_model(args.eval_model) if args.eval_model else None  # before anything is created
     torch.set_num_threads(1)
     task = envs.rl_defaults(args.env)
     defaults = task.q_learning
@@ -526,7 +579,7 @@ def main(args: Args, stop_after: int | None = None) -> dict:
         saved = checkpoint
     if saved is not None:
         if list(saved["theta"]) != mpc.theta_names:
-            raise SystemExit(f"error: --load-model {args.load_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
+            raise SystemExit(f"error: --eval-model {args.eval_model}: its θ entries {list(saved['theta'])} are not the MPC's {mpc.theta_names}")
         mpc.theta = np.array(list(saved["theta"].values()))
 
     solver = mpc.solver
@@ -748,21 +801,21 @@ def main(args: Args, stop_after: int | None = None) -> dict:
     n_steps = global_step + (len(rows) if args.final_eval and not interrupted else 0)
     solves = timer.v_solve + timer.q_solve
     rest = timer.total - solves - timer.gradient
-    summary = {
-        "run_dir": run_dir, "episode_costs": episode_costs, "episode_violations": episode_violations,
-        "theta": dict(zip(mpc.theta_names, mpc.theta.tolist())), "failures": total_failures,
-        "timeouts": mpc.solve_timeouts, "nonfinite": mpc.solve_nonfinite, "degenerate_gradients": mpc.degenerate_gradients,
-        "skipped_updates": total_skipped, "clipped_updates": total_clipped,
-        "wall_time": time.time() - start_time, "n_steps": n_steps,
-        "time_per_step": {"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
-                          "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
-        "overhead_ratio": (timer.gradient + rest) / solves if solves > 0 else float("nan"),
-        "episode_times": episode_times, "episode_splits": episode_splits, "q_reused": timer.q_reused, "solver": solver,
-        "figures": figures, "outputs": outputs, "interrupted": interrupted, "episodes": episodes_done,
-        "training_rows": training_rows,
-    }
-    tps = {k: 1e3 * v for k, v in summary["time_per_step"].items()}
-    print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary["theta"].items()))
+    summary = QLearningResult(
+        run_dir=run_dir, episode_costs=episode_costs, episode_violations=episode_violations,
+        theta=dict(zip(mpc.theta_names, mpc.theta.tolist())), failures=total_failures,
+        timeouts=mpc.solve_timeouts, nonfinite=mpc.solve_nonfinite, degenerate_gradients=mpc.degenerate_gradients,
+        skipped_updates=total_skipped, clipped_updates=total_clipped,
+        wall_time=time.time() - start_time, n_steps=n_steps,
+        time_per_step={"v_solve": timer.v_solve / max(n_steps, 1), "q_solve": timer.q_solve / max(n_steps, 1),
+                       "gradient": timer.gradient / max(n_steps, 1), "rest": rest / max(n_steps, 1)},
+        overhead_ratio=(timer.gradient + rest) / solves if solves > 0 else float("nan"),
+        episode_times=episode_times, episode_splits=episode_splits, q_reused=timer.q_reused, solver=solver,
+        figures=figures, outputs=outputs, interrupted=interrupted, episodes=episodes_done,
+        training_rows=training_rows,
+    )
+    tps = {k: 1e3 * v for k, v in summary.time_per_step.items()}
+    print("final θ: " + ", ".join(f"{n}={v:.4g}" for n, v in summary.theta.items()))
     n_train = min(args.total_episodes, episodes_done)
     costs_note = (f"episode cost first {episode_costs[0]:.3f}, last training {episode_costs[n_train - 1]:.3f}"
                   if n_train > 0 else "no training")
@@ -776,12 +829,12 @@ def main(args: Args, stop_after: int | None = None) -> dict:
           f"skipped updates {total_skipped}, "
           f"clipped updates {total_clipped} | "
           f"per step [ms]: V {tps['v_solve']:.2f}, Q {tps['q_solve']:.2f}, gradient {tps['gradient']:.3f}, "
-          f"rest {tps['rest']:.3f} (non-solve {100 * summary['overhead_ratio']:.1f}% of solves) | "
-          f"wall time {summary['wall_time']:.1f} s")
+          f"rest {tps['rest']:.3f} (non-solve {100 * summary.overhead_ratio:.1f}% of solves) | "
+          f"wall time {summary.wall_time:.1f} s")
     print("wrote:\n" + "\n".join(f"  {path}  ({what})" for what, path in outputs.items()))
     return summary
 
 
 if __name__ == "__main__":
-    if main(tyro.cli(Args)).get("interrupted"):
+    if main(tyro.cli(Args)).interrupted:
         sys.exit(130)  # stopped by SIGINT/SIGTERM; the results so far are written

@@ -1,6 +1,7 @@
-"""What mpc_td3.py and mpc_ddpg.py share besides the algorithm: the replay buffer with the MPC
-actor's warm starts, the training envs that --resume can rebuild (ReplayableEnv, replay_env,
-make_training_envs), and the progress bars, one per training phase (training_phases)."""
+"""The training parts of mpc_td3.py and mpc_ddpg.py (their other shared code is in rl_common.py):
+the replay buffer with the MPC actor's warm starts, the training envs that --resume can rebuild
+(ReplayableEnv, replay_env, make_training_envs), and the progress bars, one per training phase
+(training_phases)."""
 
 import functools
 import signal
@@ -136,10 +137,10 @@ class ReplayBuffer:
                     value = getattr(s, name)
                     warm[name][i, : value.size], warm[name][i, value.size :] = value, 0.0
 
-    def refresh_warm_starts(self, side: str, idx, sols: list[Solution]) -> None:
+    def refresh_warm_starts(self, side: str, idx, sols: list[Solution | None]) -> None:
         """The successful ones of sols, solved at rows idx, become those rows' warm starts (a
-        failed solve keeps the old one)."""
-        ok = [j for j, s in enumerate(sols) if s.success]
+        failed solve keeps the old one; None, the MLP actor's, stores nothing)."""
+        ok = [j for j, s in enumerate(sols) if s is not None and s.success]
         self.set_warm_starts(side, np.asarray(idx)[ok], [sols[j] for j in ok])
 
     def warm_starts(self, side: str, idx) -> list[Solution | None]:

@@ -194,9 +194,9 @@ def run_trial(trial: Trial, run_dir: str, root: str) -> dict:
         os.chdir(cwd)
     wall_time = time.time() - start
     if trial.script == "mpc_q_learning":
-        rows = q_learning_curve(os.path.join(run_dir, result["run_dir"]))
+        rows = q_learning_curve(os.path.join(run_dir, result.run_dir))
     else:
-        rows = tensorboard_curve(os.path.join(run_dir, "runs", result["run_name"]))
+        rows = tensorboard_curve(os.path.join(run_dir, "runs", result.run_name))
     return {"trial": dataclasses.asdict(trial), "wall_time": wall_time, "rows": rows}
 
 

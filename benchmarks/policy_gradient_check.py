@@ -90,7 +90,7 @@ def train_with_checkpoints(task: str, args: Args, workdir: str) -> list[tuple[in
         for step in steps:
             if run_dir is None:
                 result = mpc_td3.main(run_args, stop_after=step)
-                run_dir = result["outputs"]["run folder (TensorBoard events)"]
+                run_dir = result.outputs["run folder (TensorBoard events)"]
             else:
                 mpc_td3.main(mpc_td3.Args(resume=run_dir), stop_after=step)
             path = os.path.join(workdir, run_dir, f"checkpoint_{step}.cleanrl_model")
@@ -141,7 +141,7 @@ def cos(a, b) -> float:
 def load_checkpoint(path: str):
     """(actor, qf1, replay buffer, run args, env, training state) of a kept checkpoint of mpc_td3.py."""
     checkpoint = torch.load(path, weights_only=True)
-    run_args = mpc_td3.with_task_defaults(mpc_td3.saved_args(checkpoint, resume=None, eval_model=None))
+    run_args = mpc_td3.with_task_defaults(mpc_td3.saved_args(checkpoint, mpc_td3.Args, resume=None, eval_model=None))
     env = mpc_td3.make_env(run_args)
     actor, _ = mpc_td3.build_actor(run_args, env)
     actor.load_state_dict(checkpoint["actor"])

@@ -137,18 +137,18 @@ def benchmark(N: int, args: Args, peer_python: str | None) -> list[dict]:
             info = peer_info.setdefault(solver, {"failed_steps": 0, "V_s0": out["V_s0"], "peer": out["peer"]})
             info["failed_steps"] += out["failed_steps"]
         s = run_ours(N, args.episodes, args.seed)
-        steps = s["episode_splits"][0]["steps"]
-        ours_times += [t / steps for t in s["episode_times"][1:]]
-        parts += s["episode_splits"][1:]
+        steps = s.episode_splits[0]["steps"]
+        ours_times += [t / steps for t in s.episode_times[1:]]
+        parts += s.episode_splits[1:]
         summaries.append(s)
     ours_ms = 1e3 * float(np.median(ours_times))
     # the parts: mean over the timed episodes (they add up to the mean, which the median may differ from)
     split = {k: 1e3 * float(np.mean([p[k] / p["steps"] for p in parts])) for k in ("v_solve", "q_solve", "gradient", "rest")}
     base = {"N": N, "episode_length": int(round(steps)), "timed_episodes": args.episodes, "rounds": args.rounds,
-            "ours_solver": summaries[0]["solver"], "ours_ms": ours_ms, "ours_v_ms": split["v_solve"],
+            "ours_solver": summaries[0].solver, "ours_ms": ours_ms, "ours_v_ms": split["v_solve"],
             "ours_q_ms": split["q_solve"], "ours_gradient_ms": split["gradient"], "ours_rest_ms": split["rest"],
-            "ours_q_reused": sum(s["q_reused"] for s in summaries) / sum(s["n_steps"] for s in summaries),
-            "ours_failures": sum(s["failures"] for s in summaries), "V_s0_ours": our_value_at_start(N, args.seed)}
+            "ours_q_reused": sum(s.q_reused for s in summaries) / sum(s.n_steps for s in summaries),
+            "ours_failures": sum(s.failures for s in summaries), "V_s0_ours": our_value_at_start(N, args.seed)}
     if not peer_times:
         return [{**base, "peer": "", "peer_solver": "", "peer_ms": float("nan"), "ratio": float("nan"),
                  "peer_failed_steps": "", "V_s0_peer": float("nan")}]

@@ -190,7 +190,7 @@ def speed_rows(args: Args) -> list[dict]:
                                             eval_frequency=10**9, eval_episodes=1)
                     with open(os.devnull, "w") as null, redirect_stdout(null), redirect_stderr(null):
                         result = mpc_td3.main(run_args)
-                    seconds, steps = result["phase_seconds"], result["phase_steps"]
+                    seconds, steps = result.phase_seconds, result.phase_steps
                     for phase in PHASES + ("all",):
                         n = sum(steps.values()) if phase == "all" else steps.get(phase, 0)
                         t = sum(seconds.values()) if phase == "all" else seconds.get(phase, 0.0)

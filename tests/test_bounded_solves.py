@@ -179,7 +179,7 @@ def hanging_loop(conn, mpc):
     real_loop(conn, mpc)
 
 mpc_core.parallel._guard_loop = hanging_loop  # _GuardProcess looks it up there
-sys.exit(130 if mpc_td3.main(tyro.cli(mpc_td3.Args)).get("interrupted") else 0)
+sys.exit(130 if mpc_td3.main(tyro.cli(mpc_td3.Args)).interrupted else 0)
 '''
 
 

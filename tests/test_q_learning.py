@@ -43,8 +43,8 @@ def short_run(tmp_path_factory):
 
 def test_short_run_writes_figure_data(short_run):
     args, out = short_run
-    run_dir = out["run_dir"]
-    names = list(out["theta"])
+    run_dir = out.run_dir
+    names = list(out.theta)
     assert names == envs.make_mpc("linear_system", N=N_SHORT).theta_names
 
     header, training = read_csv(os.path.join(run_dir, "training.csv"))
@@ -55,9 +55,9 @@ def test_short_run_writes_figure_data(short_run):
     theta0 = training[0, 1:-2]
     np.testing.assert_allclose(theta0, envs.make_mpc("linear_system", N=N_SHORT).theta)
     assert not np.allclose(training[-1, 1:-2], theta0)
-    np.testing.assert_allclose(training[-1, 1:-2], list(out["theta"].values()))
-    np.testing.assert_allclose(training[:, -2], out["episode_costs"])
-    np.testing.assert_array_equal(training[:, -1], out["episode_violations"])
+    np.testing.assert_allclose(training[-1, 1:-2], list(out.theta.values()))
+    np.testing.assert_allclose(training[:, -2], out.episode_costs)
+    np.testing.assert_array_equal(training[:, -1], out.episode_violations)
 
     for i in range(4):
         header_i, episode = read_csv(os.path.join(run_dir, "episodes", f"episode_{i}.csv"))
@@ -71,26 +71,26 @@ def test_short_run_writes_figure_data(short_run):
         costs = [envs.linear_system.stage_cost(nxt[1:3], row[3:4], "indicator")[0] for row, nxt in zip(episode, episode[1:])]
         np.testing.assert_allclose(episode[:-1, 4], costs, rtol=1e-12)
         assert episode[:, 4].sum() == pytest.approx(training[i, -2])
-    for png in out["figures"]:
+    for png in out.figures:
         assert os.path.getsize(png) > 10_000
 
 
 def test_short_run_lists_what_it_wrote(short_run):
     _, out = short_run
-    assert {"training CSV", "model", "figure 1", "figure 2"} <= set(out["outputs"])
-    assert all(os.path.exists(path) for path in out["outputs"].values()), out["outputs"]
-    episode_csvs = sorted(os.listdir(out["outputs"]["episode CSVs, episode_0.csv ... episode_3.csv"]))
+    assert {"training CSV", "model", "figure 1", "figure 2"} <= set(out.outputs)
+    assert all(os.path.exists(path) for path in out.outputs.values()), out.outputs
+    episode_csvs = sorted(os.listdir(out.outputs["episode CSVs, episode_0.csv ... episode_3.csv"]))
     assert episode_csvs == [*[f"episode_{i}.csv" for i in range(4)], "initial_evaluation.csv"]
     # the figure's "before": the initial θ on the final evaluation's episode (same initial state, no noise)
-    header, initial = read_csv(os.path.join(out["run_dir"], "episodes", "initial_evaluation.csv"))
-    _, final = read_csv(os.path.join(out["run_dir"], "episodes", "episode_3.csv"))
+    header, initial = read_csv(os.path.join(out.run_dir, "episodes", "initial_evaluation.csv"))
+    _, final = read_csv(os.path.join(out.run_dir, "episodes", "episode_3.csv"))
     assert initial.shape == final.shape and np.array_equal(initial[0, 1:3], final[0, 1:3])
     assert not np.allclose(initial[:, -1], final[:, -1])  # another θ, another episode cost
 
 
 def test_short_run_writes_tensorboard_scalars(short_run):
     _, out = short_run
-    events = glob.glob(os.path.join(out["run_dir"], "events.out.tfevents.*"))
+    events = glob.glob(os.path.join(out.run_dir, "events.out.tfevents.*"))
     assert len(events) == 1
     acc = EventAccumulator(events[0])
     acc.Reload()
@@ -98,37 +98,37 @@ def test_short_run_writes_tensorboard_scalars(short_run):
     expected = {"losses/td_error", "charts/episodic_cost", "charts/episodic_return", "charts/constraint_violations",
                 "charts/SPS", "mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients",
                 "mpc/sensitivity_time",
-                *[f"theta/{n}" for n in out["theta"]]}
+                *[f"theta/{n}" for n in out.theta]}
     assert expected <= tags, expected - tags
     costs = [e.value for e in acc.Scalars("charts/episodic_cost")]
-    np.testing.assert_allclose(costs, out["episode_costs"][:3], rtol=1e-6)
+    np.testing.assert_allclose(costs, out.episode_costs[:3], rtol=1e-6)
     assert [e.step for e in acc.Scalars("charts/episodic_cost")] == [20, 40, 60]
     # the paper's settings: constant α = 1e-4, no exploration
     np.testing.assert_allclose([e.value for e in acc.Scalars("charts/learning_rate")], [1e-4] * 3, rtol=1e-6)
     np.testing.assert_allclose([e.value for e in acc.Scalars("charts/exploration_noise")], [0.0] * 3)
     degenerate = [e.value for e in acc.Scalars("mpc/degenerate_gradients")]  # the MPC's cumulative counter
-    assert len(degenerate) == 4 and degenerate == sorted(degenerate) and degenerate[-1] == out["degenerate_gradients"]
+    assert len(degenerate) == 4 and degenerate == sorted(degenerate) and degenerate[-1] == out.degenerate_gradients
     assert len(acc.Scalars("losses/update_norm")) == 3
     b0 = acc.Scalars("theta/b_0")[-1].value
-    assert b0 == pytest.approx(out["theta"]["b_0"], rel=1e-6, abs=1e-9)
+    assert b0 == pytest.approx(out.theta["b_0"], rel=1e-6, abs=1e-9)
     assert all(e.value > 0 for e in acc.Scalars("mpc/iterations"))
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
 
 
 def test_saved_model_loads_for_evaluation(short_run, tmp_path):
     args, out = short_run
-    model = os.path.join(out["run_dir"], f"{args.exp_name}.cleanrl_model")
-    evaluation = ql.main(ql.Args(horizon=N_SHORT, total_episodes=0, episode_length=20, load_model=model,
+    model = os.path.join(out.run_dir, f"{args.exp_name}.cleanrl_model")
+    evaluation = ql.main(ql.Args(horizon=N_SHORT, total_episodes=0, episode_length=20, eval_model=model,
                                  runs_dir=str(tmp_path), progress_bar=False))
-    assert evaluation["theta"] == out["theta"]  # no learning during the evaluation
-    assert evaluation["episode_costs"][0] == pytest.approx(out["episode_costs"][-1], rel=1e-6)
+    assert evaluation.theta == out.theta  # no learning during the evaluation
+    assert evaluation.episode_costs[0] == pytest.approx(out.episode_costs[-1], rel=1e-6)
 
 
 def test_same_seed_twice_gives_the_same_run(short_run, tmp_path):
     args, out = short_run
     again = ql.main(ql.Args(**{**vars(args), "runs_dir": str(tmp_path), "plot": False, "save_model": False}))
-    assert again["theta"] == out["theta"]
-    assert again["episode_costs"] == out["episode_costs"] and again["episode_violations"] == out["episode_violations"]
+    assert again.theta == out.theta
+    assert again.episode_costs == out.episode_costs and again.episode_violations == out.episode_violations
 
 
 def collect_transitions(mpc, n_steps, seed=0):
@@ -271,18 +271,18 @@ def test_per_step_replay_run_with_decaying_exploration(tmp_path):
                    exploration_fraction=1.0,
                    final_eval=False, runs_dir=str(tmp_path), progress_bar=False)
     out = ql.main(args)
-    assert out["failures"] == 0 and out["skipped_updates"] == 0
+    assert out.failures == 0 and out.skipped_updates == 0
     theta0 = envs.make_mpc("linear_system", N=N_SHORT).theta
-    assert not np.allclose(list(out["theta"].values()), theta0)
-    acc = EventAccumulator(glob.glob(os.path.join(out["run_dir"], "events.out.tfevents.*"))[0])
+    assert not np.allclose(list(out.theta.values()), theta0)
+    acc = EventAccumulator(glob.glob(os.path.join(out.run_dir, "events.out.tfevents.*"))[0])
     acc.Reload()
     np.testing.assert_allclose([e.value for e in acc.Scalars("charts/exploration_noise")], [0.2, 0.1])
     # 25 updates from step 5 on, each re-solving 4 replayed Q- and V-problems: solve time
     # dominates the gradients (measured with sqp_hpipm: Q 2.6, V 2.6, ∇θQ 0.27 ms per step; a
     # loaded machine has made a gradient pass take 3.7 ms, hence the margin)
-    tps = out["time_per_step"]
+    tps = out.time_per_step
     assert tps["q_solve"] + tps["v_solve"] > tps["gradient"]
-    _, episode = read_csv(os.path.join(out["run_dir"], "episodes", "episode_0.csv"))
+    _, episode = read_csv(os.path.join(out.run_dir, "episodes", "episode_0.csv"))
     assert episode.shape == (15, 5)
 
 
@@ -298,12 +298,12 @@ def test_paper_settings_remove_the_violations_quickly(tmp_path):
     episodes are gone after two updates (measured: 39, 45, 0, 0, then 0 in the evaluation), and
     b_0 backs off beyond the mean disturbance -0.05 (measured: -0.073)."""
     out = ql.main(ql.Args(horizon=N_SHORT, total_episodes=4, runs_dir=str(tmp_path), progress_bar=False))
-    violations, costs = out["episode_violations"], out["episode_costs"]  # 4 training episodes + evaluation
+    violations, costs = out.episode_violations, out.episode_costs  # 4 training episodes + evaluation
     assert violations[0] >= 20  # the initial model drives s_0 below its bound
     assert max(violations[-3:]) < violations[0] / 10, violations
     assert costs[-1] < 0.01 * costs[0], costs  # the indicator cost dominates the first episode
-    assert -0.12 < out["theta"]["b_0"] < -0.05, out["theta"]
-    assert out["failures"] == 0
+    assert -0.12 < out.theta["b_0"] < -0.05, out.theta
+    assert out.failures == 0
 
 
 @pytest.mark.slow
@@ -313,16 +313,16 @@ def test_paper_case_study_with_the_papers_settings(tmp_path):
     mean disturbance -0.05 (measured: -0.092), f stays of order 1e-3, and the episode cost falls
     by more than two orders of magnitude (4509 → 7.7)."""
     out = ql.main(ql.Args(runs_dir=str(tmp_path), progress_bar=False, plot=True))
-    violations, costs = out["episode_violations"], out["episode_costs"]
+    violations, costs = out.episode_violations, out.episode_costs
     assert len(violations) == 31 and violations[0] >= 20
     assert sum(violations[20:]) == 0 and sum(violations[5:]) <= 2, violations
     assert max(costs[20:]) < 0.01 * costs[0], costs
-    _, training = read_csv(os.path.join(out["run_dir"], "training.csv"))
-    names = list(out["theta"])
+    _, training = read_csv(os.path.join(out.run_dir, "training.csv"))
+    names = list(out.theta)
     b0 = training[:, 1 + names.index("b_0")]
     assert -0.12 < b0[-1] < -0.05 and np.ptp(b0[-10:]) < 0.005, b0  # settled, beyond the mean disturbance
-    assert max(abs(out["theta"][f"f_{i}"]) for i in range(3)) < 0.01
-    assert out["failures"] == 0 and len(out["figures"]) == 2
+    assert max(abs(out.theta[f"f_{i}"]) for i in range(3)) < 0.01
+    assert out.failures == 0 and len(out.figures) == 2
 
 
 def test_solver_is_the_tasks_q_learning_default():
@@ -339,8 +339,8 @@ def test_short_run_uses_the_tasks_solver_and_takes_q_from_v(short_run):
     """Without exploration the action is the V-solution's u0: every Q(s, a) comes from the V-solution
     at s (q_from_v), no Q-solve."""
     args, out = short_run
-    assert out["solver"] == "sqp_hpipm"
-    assert out["q_reused"] == out["n_steps"]
+    assert out.solver == "sqp_hpipm"
+    assert out.q_reused == out.n_steps
 
 
 @pytest.mark.parametrize("solver", ["sqp_hpipm", "ipopt"])

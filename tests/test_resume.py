@@ -31,17 +31,17 @@ RESUME = {**TINY, "eval_frequency": 80}
 
 
 def same_run(resumed, full):
-    np.testing.assert_allclose(list(resumed["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
-    assert resumed["theta"] != resumed["theta_initial"] or not resumed["theta"]  # (the MLP actor has no θ)
-    assert resumed["evaluations"] == full["evaluations"]
-    assert resumed["episode_returns"] == full["episode_returns"]
+    np.testing.assert_allclose(list(resumed.theta.values()), list(full.theta.values()), rtol=1e-9, atol=0)
+    assert resumed.theta != resumed.theta_initial or not resumed.theta  # (the MLP actor has no θ)
+    assert resumed.evaluations == full.evaluations
+    assert resumed.episode_returns == full.episode_returns
     # the networks of the final checkpoints (MLP or MPC actor, critics) are equal too
-    final = [torch.load(r["outputs"]["checkpoint (θ, networks)"], weights_only=True) for r in (resumed, full)]
+    final = [torch.load(r.outputs["checkpoint (θ, networks)"], weights_only=True) for r in (resumed, full)]
     for name in ("actor", "qf1"):
         for key, value in final[1][name].items():
             torch.testing.assert_close(final[0][name][key], value, rtol=0, atol=0)
     for key in ("eval_return", "eval_violation", "solves", "failures", "policy_gradients", "degenerate_gradients", "steps"):
-        assert resumed[key] == full[key], key
+        assert getattr(resumed, key) == getattr(full, key), key
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
@@ -49,27 +49,27 @@ def test_resume_equals_the_uninterrupted_run(script, tmp_path, monkeypatch, caps
     monkeypatch.chdir(tmp_path)
     full = script.main(script.Args(env="linear_system", seed=3, **RESUME))
     stopped = script.main(script.Args(env="linear_system", seed=3, **RESUME), stop_after=130)
-    assert stopped["interrupted"] and stopped["steps"] == 130
-    run_dir = f"runs/{stopped['run_name']}"
+    assert stopped.interrupted and stopped.steps == 130
+    run_dir = f"runs/{stopped.run_name}"
     # TensorBoard reads a folder's event files in the order of their names: the second of their
     # creation, then a per-process counter compared as text (…9 after …10); a new second for each
     time.sleep(1.1)
     again = script.main(script.Args(resume=run_dir, total_timesteps=5, seed=9), stop_after=150)  # other options are ignored
-    assert again["interrupted"] and again["steps"] == 150
+    assert again.interrupted and again.steps == 150
     time.sleep(1.1)
     resumed = script.main(script.Args(resume=run_dir + "/"))
-    assert not resumed["interrupted"] and resumed["run_name"] == stopped["run_name"]
+    assert not resumed.interrupted and resumed.run_name == stopped.run_name
     same_run(resumed, full)
     # the learning curve and the TensorBoard scalars of the resumed run folder are the full run's
     np.testing.assert_array_equal(np.loadtxt(f"{run_dir}/evaluations.csv", delimiter=",", skiprows=1),
-                                  np.array(full["evaluations"]))
+                                  np.array(full.evaluations))
     runs = {}
-    for name in (full["run_name"], stopped["run_name"]):
+    for name in (full.run_name, stopped.run_name):
         acc = EventAccumulator(f"runs/{name}", size_guidance={"scalars": 0})
         acc.Reload()
         runs[name] = {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
                       if not tag.startswith(("time/", "charts/SPS", "mpc/solve_time", "mpc/sensitivity_time", "mpc/batch_solve"))}
-    assert runs[full["run_name"]] == runs[stopped["run_name"]]
+    assert runs[full.run_name] == runs[stopped.run_name]
 
 
 @pytest.mark.parametrize("script, actor, stop_after", [(mpc_td3, "mpc", 80), (mpc_ddpg, "mpc", 80), (mpc_td3, "mlp", 40)],
@@ -78,13 +78,13 @@ def test_resume_before_the_actor_starts(script, actor, stop_after, tmp_path, mon
     monkeypatch.chdir(tmp_path)
     full = script.main(script.Args(env="linear_system", seed=4, actor=actor, **RESUME))
     stopped = script.main(script.Args(env="linear_system", seed=4, actor=actor, **RESUME), stop_after=stop_after)
-    same_run(script.main(script.Args(resume=f"runs/{stopped['run_name']}")), full)
+    same_run(script.main(script.Args(resume=f"runs/{stopped.run_name}")), full)
 
 
 def test_resume_refuses_foreign_or_missing_checkpoints(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     tiny = {**TINY, "total_timesteps": 60, "actor_starts": 0}
-    ddpg_run = f"runs/{mpc_ddpg.main(mpc_ddpg.Args(env='linear_system', **tiny), stop_after=55)['run_name']}"
+    ddpg_run = f"runs/{mpc_ddpg.main(mpc_ddpg.Args(env='linear_system', **tiny), stop_after=55).run_name}"
     for args, message in [
         ((ddpg_run,), "not a model of mpc_td3.py, written by mpc_ddpg.py"),
         (("runs/nothing",), "no such run folder"),
@@ -130,9 +130,9 @@ def test_resume_from_the_command_line_after_sigterm(tmp_path, monkeypatch):
     full = mpc_td3.main(mpc_td3.Args(**options))
     checkpoint = torch.load(f"{run_dir}/checkpoint.cleanrl_model", weights_only=True)
     assert checkpoint["step"] == 400
-    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
+    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full.theta.values()), rtol=1e-9, atol=0)
     np.testing.assert_array_equal(np.loadtxt(f"{run_dir}/evaluations.csv", delimiter=",", skiprows=1),
-                                  np.array(full["evaluations"]))
+                                  np.array(full.evaluations))
 
 
 @pytest.mark.parametrize("task", ["linear_system", "chain_mass", "hvac", "cartpole"])
@@ -176,23 +176,23 @@ def test_q_learning_resume_equals_the_uninterrupted_run(options, tmp_path):
     args = dict(QL_TINY, seed=2, **options)
     full = ql.main(ql.Args(runs_dir=str(tmp_path / "full"), **args))
     stopped = ql.main(ql.Args(runs_dir=str(tmp_path / "stopped"), **args), stop_after=1)
-    assert stopped["interrupted"] and stopped["episodes"] == 1 and len(stopped["training_rows"]) == 1
-    run_dir = stopped["run_dir"]
+    assert stopped.interrupted and stopped.episodes == 1 and len(stopped.training_rows) == 1
+    run_dir = stopped.run_dir
     again = ql.main(ql.Args(resume=run_dir, total_episodes=9, seed=7), stop_after=3)  # other options are ignored
-    assert again["interrupted"] and again["episodes"] == 3
+    assert again.interrupted and again.episodes == 3
     resumed = ql.main(ql.Args(resume=run_dir + "/"))
-    assert not resumed["interrupted"] and resumed["run_dir"] == run_dir and resumed["episodes"] == 4
-    np.testing.assert_allclose(list(resumed["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
-    assert resumed["training_rows"][-1][1:-2] != resumed["training_rows"][0][1:-2]  # θ moved
+    assert not resumed.interrupted and resumed.run_dir == run_dir and resumed.episodes == 4
+    np.testing.assert_allclose(list(resumed.theta.values()), list(full.theta.values()), rtol=1e-9, atol=0)
+    assert resumed.training_rows[-1][1:-2] != resumed.training_rows[0][1:-2]  # θ moved
     for key in ("training_rows", "episode_costs", "episode_violations", "failures", "skipped_updates", "n_steps"):
-        assert resumed[key] == full[key], key
-    with open(f"{run_dir}/training.csv") as a, open(f"{full['run_dir']}/training.csv") as b:
+        assert getattr(resumed, key) == getattr(full, key), key
+    with open(f"{run_dir}/training.csv") as a, open(f"{full.run_dir}/training.csv") as b:
         assert a.read() == b.read()
     for i in range(4):
-        with open(f"{run_dir}/episodes/episode_{i}.csv") as a, open(f"{full['run_dir']}/episodes/episode_{i}.csv") as b:
+        with open(f"{run_dir}/episodes/episode_{i}.csv") as a, open(f"{full.run_dir}/episodes/episode_{i}.csv") as b:
             assert a.read() == b.read()
     runs = []
-    for path in (full["run_dir"], run_dir):
+    for path in (full.run_dir, run_dir):
         acc = EventAccumulator(path, size_guidance={"scalars": 0})
         acc.Reload()
         runs.append({tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
@@ -230,8 +230,8 @@ def test_q_learning_resume_from_the_command_line_after_sigterm(tmp_path):
     full = ql.main(ql.Args(runs_dir=str(tmp_path / "full"), progress_bar=False, **options))
     checkpoint = torch.load(tmp_path / run_dir / "checkpoint.cleanrl_model", weights_only=True)
     assert checkpoint["resume"]["episode"] == 9
-    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full["theta"].values()), rtol=1e-9, atol=0)
-    with open(tmp_path / run_dir / "training.csv") as a, open(f"{full['run_dir']}/training.csv") as b:
+    np.testing.assert_allclose(list(checkpoint["theta"].values()), list(full.theta.values()), rtol=1e-9, atol=0)
+    with open(tmp_path / run_dir / "training.csv") as a, open(f"{full.run_dir}/training.csv") as b:
         assert a.read() == b.read()
 
 

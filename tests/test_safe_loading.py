@@ -15,15 +15,16 @@ import torch
 import mpc_ddpg
 import mpc_q_learning
 import mpc_td3
+import rl_common
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {"td3": mpc_td3, "ddpg": mpc_ddpg, "q_learning": mpc_q_learning}
 
 
 def load(script, path):
-    """The script's entry point on the model file (--eval-model, or --load-model for Q-learning)."""
+    """The script's entry point on the model file (--eval-model; Q-learning evaluates it with --total-episodes 0)."""
     if script is mpc_q_learning:
-        return script.main(script.Args(load_model=str(path), total_episodes=0, progress_bar=False))
+        return script.main(script.Args(eval_model=str(path), total_episodes=0, progress_bar=False))
     return script.main(script.Args(eval_model=str(path)))
 
 
@@ -67,7 +68,7 @@ def mlp_model(script, path):
     args = script.with_task_defaults(script.Args(env="linear_system", actor="mlp"))
     env = script.make_env(args)
     actor, _ = script.build_actor(args, env)
-    script.save_model(str(path), args, actor, qf1=script.QNetwork(env))
+    rl_common.save_model(str(path), script.SCRIPT, args, actor, qf1=script.QNetwork(env))
     return path
 
 
@@ -93,18 +94,20 @@ def test_saved_mlp_model_holds_only_plain_values_and_evaluates(tmp_path, monkeyp
     assert checkpoint["script"] == "mpc_td3" and isinstance(checkpoint["args"]["theta_bounds"], list)
     monkeypatch.chdir(tmp_path)
     out = mpc_td3.main(mpc_td3.Args(eval_model=str(path), eval_episodes=1))
-    assert out["theta"] == {} and out["eval_return"] < 0.0
+    assert out.theta == {} and out.eval_return < 0.0
 
 
 def test_every_torch_load_uses_weights_only():
     # the scripts read saved files through checkpointing.load_saved, which loads with weights_only=True
+    # (mpc_td3.py and mpc_ddpg.py through rl_common.load_model)
     shared = re.findall(r"torch\.load\(([^)]*)\)", (ROOT / "checkpointing.py").read_text())
     assert shared and all("weights_only=True" in call for call in shared), shared
-    for name in ("mpc_td3.py", "mpc_ddpg.py", "mpc_q_learning.py"):
+    for name, call in (("mpc_td3.py", "load_checkpoint("), ("mpc_ddpg.py", "load_checkpoint("),
+                       ("mpc_q_learning.py", "load_saved(path, flag, SCRIPT)"), ("rl_common.py", "load_saved(path, flag, script)")):
         text = (ROOT / name).read_text()
         calls = re.findall(r"torch\.load\(([^)]*)\)", text)
         assert all("weights_only=True" in call for call in calls), (name, calls)
-        assert "load_saved(path, flag, SCRIPT)" in text, name
+        assert call in text, name
 
 
 def test_missing_model_from_the_command_line_exits_without_traceback(tmp_path):

@@ -107,14 +107,14 @@ def test_td3_ddpg_train_the_mpc_actor_on_the_new_tasks(script, task, tmp_path, m
     short_episodes = (f"{defaults.episode_length_option}=50",)
     result = script.main(script.Args(env=task, seed=2, save_model=True, env_kwargs=short_episodes, **TINY))
     mpc = envs.make_mpc(task, N=defaults.horizon, learn=defaults.learn)
-    assert list(result["theta"]) == mpc.theta_names  # the task's default θ
-    theta = np.array(list(result["theta"].values()))
-    theta0 = np.array([result["theta_initial"][n] for n in result["theta"]])
+    assert list(result.theta) == mpc.theta_names  # the task's default θ
+    theta = np.array(list(result.theta.values()))
+    theta0 = np.array([result.theta_initial[n] for n in result.theta])
     assert np.all(np.isfinite(theta)) and np.max(np.abs(theta - theta0)) > 1e-5  # the actor updates moved θ
-    assert result["failures"] == 0 and result["policy_gradients"] == 29 * 4  # steps 62, 64, ..., 118
-    assert np.isfinite(result["eval_return"])
-    evaluation = script.main(script.Args(eval_model=result["outputs"]["model"], eval_episodes=1))
-    assert evaluation["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
+    assert result.failures == 0 and result.policy_gradients == 29 * 4  # steps 62, 64, ..., 118
+    assert np.isfinite(result.eval_return)
+    evaluation = script.main(script.Args(eval_model=result.outputs["model"], eval_episodes=1))
+    assert evaluation.eval_return == pytest.approx(result.eval_return, rel=1e-6)
 
 
 def test_q_learning_refuses_a_task_that_does_not_offer_it(tmp_path):
@@ -131,12 +131,12 @@ def test_q_learning_runs_on_every_task(task, tmp_path):
     length = 12 if task == "hvac" else 6
     out = mpc_q_learning.main(mpc_q_learning.Args(env=task, total_episodes=2, episode_length=length, horizon=6,
                                                   runs_dir=str(tmp_path), progress_bar=False))
-    assert out["failures"] == 0 and out["n_steps"] == 3 * length
-    assert list(out["theta"]) == envs.make_mpc(task, N=2, learn=q.learn).theta_names
-    first = np.array(out["training_rows"][0][1:-2])
-    assert np.all(np.isfinite(list(out["theta"].values())))
-    assert not np.array_equal(first, np.array(out["training_rows"][1][1:-2]))  # episode 0's update moved θ
-    header = open(os.path.join(out["run_dir"], "episodes", "episode_0.csv")).readline().strip().split(",")
+    assert out.failures == 0 and out.n_steps == 3 * length
+    assert list(out.theta) == envs.make_mpc(task, N=2, learn=q.learn).theta_names
+    first = np.array(out.training_rows[0][1:-2])
+    assert np.all(np.isfinite(list(out.theta.values())))
+    assert not np.array_equal(first, np.array(out.training_rows[1][1:-2]))  # episode 0's update moved θ
+    header = open(os.path.join(out.run_dir, "episodes", "episode_0.csv")).readline().strip().split(",")
     assert sum(column.startswith("x_") for column in header) == envs.make_mpc(task, N=2).nx  # the MPC's state
 
 

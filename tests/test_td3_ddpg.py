@@ -44,38 +44,38 @@ def test_mpc_actor_linear_system_trains_and_logs(script, tmp_path, monkeypatch, 
     result = script.main(args)
     printed = capsys.readouterr().out
     assert "MPC solver: sqp_hpipm (a QP, N·nx = 10 < 40" in printed  # what "auto" chose at horizon 5, and why
-    assert set(result["outputs"]) >= {"run folder (TensorBoard events)", "model"}
-    for path in result["outputs"].values():  # every output exists and its path is printed at the end
+    assert set(result.outputs) >= {"run folder (TensorBoard events)", "model"}
+    for path in result.outputs.values():  # every output exists and its path is printed at the end
         assert os.path.exists(path) and f"  {path}  (" in printed.split("wrote:")[-1], (path, printed)
-    tags = scalars(result["run_name"])
+    tags = scalars(result.run_name)
     assert set(CLEANRL_KEYS + MPC_KEYS) <= tags
-    names = list(result["theta"])
+    names = list(result.theta)
     assert {f"theta/{name}" for name in names} <= tags
     if script is mpc_td3:
         assert {"losses/qf2_loss", "losses/qf2_values"} <= tags
-    theta, theta0 = np.array(list(result["theta"].values())), np.array([result["theta_initial"][n] for n in names])
+    theta, theta0 = np.array(list(result.theta.values())), np.array([result.theta_initial[n] for n in names])
     assert np.all(np.isfinite(theta))
     assert np.max(np.abs(theta - theta0)) > 1e-4  # the actor updates moved θ
-    assert result["solves"] > 150 and result["failures"] <= result["solves"]
+    assert result.solves > 150 and result.failures <= result.solves
     # 29 actor updates (global_step 102, 104, ..., 158) of 4 policy gradients each
-    assert result["policy_gradients"] == 29 * 4 and 0 <= result["degenerate_gradients"] <= result["policy_gradients"]
-    assert np.isfinite(result["eval_return"]) and result["eval_return"] < 0.0
+    assert result.policy_gradients == 29 * 4 and 0 <= result.degenerate_gradients <= result.policy_gradients
+    assert np.isfinite(result.eval_return) and result.eval_return < 0.0
 
     # the saved model evaluates (same deterministic episodes) to the same return
     # (and so does the checkpoint that every run writes; it holds the same θ and networks)
-    (best_key,) = [key for key in result["outputs"] if key.startswith("best model")]
-    assert sorted(glob.glob(f"runs/{result['run_name']}/*.cleanrl_model")) == sorted(
-        [result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"], result["outputs"][best_key]])
-    for path in (result["outputs"]["model"], result["outputs"]["checkpoint (θ, networks)"]):
+    (best_key,) = [key for key in result.outputs if key.startswith("best model")]
+    assert sorted(glob.glob(f"runs/{result.run_name}/*.cleanrl_model")) == sorted(
+        [result.outputs["model"], result.outputs["checkpoint (θ, networks)"], result.outputs[best_key]])
+    for path in (result.outputs["model"], result.outputs["checkpoint (θ, networks)"]):
         loaded = script.main(script.Args(eval_model=path, eval_episodes=1))
-        assert loaded["eval_return"] == pytest.approx(result["eval_return"], rel=1e-6)
-        assert loaded["theta"] == pytest.approx(result["theta"])
+        assert loaded.eval_return == pytest.approx(result.eval_return, rel=1e-6)
+        assert loaded.theta == pytest.approx(result.theta)
     # best_model holds the θ of the best evaluation (steps 0, 100, 160 here), which it evaluates to again
-    best_step, best_return, _ = max(result["evaluations"], key=lambda e: e[1])
+    best_step, best_return, _ = max(result.evaluations, key=lambda e: e[1])
     assert best_key == f"best model (step {best_step})"
-    best = script.main(script.Args(eval_model=result["outputs"][best_key], eval_episodes=1))
-    assert best["eval_return"] == pytest.approx(best_return, rel=1e-6)
-    assert torch.load(result["outputs"][best_key], weights_only=True)["step"] == best_step
+    best = script.main(script.Args(eval_model=result.outputs[best_key], eval_episodes=1))
+    assert best.eval_return == pytest.approx(best_return, rel=1e-6)
+    assert torch.load(result.outputs[best_key], weights_only=True)["step"] == best_step
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
@@ -86,14 +86,14 @@ def test_evaluation_frequency_does_not_change_the_training(script, tmp_path, mon
     monkeypatch.chdir(tmp_path)
     often = script.main(script.Args(env="linear_system", seed=3, **{**TINY, "eval_frequency": 40}))
     rare = script.main(script.Args(env="linear_system", seed=3, **{**TINY, "eval_frequency": 1000}))
-    assert often["theta"] == rare["theta"] != often["theta_initial"]
-    assert often["episode_returns"] == rare["episode_returns"] and often["solves"] - rare["solves"] == 0
-    assert often["eval_return"] == rare["eval_return"]
-    assert [e[0] for e in often["evaluations"]] == [0, 40, 80, 120, 160]
-    assert [e[0] for e in rare["evaluations"]] == [0, 160]
-    assert os.path.getsize(often["outputs"]["learning curve"]) > 10_000
-    curve = np.loadtxt(often["outputs"]["evaluations CSV"], delimiter=",", skiprows=1)
-    np.testing.assert_allclose(curve, np.array(often["evaluations"]))
+    assert often.theta == rare.theta != often.theta_initial
+    assert often.episode_returns == rare.episode_returns and often.solves - rare.solves == 0
+    assert often.eval_return == rare.eval_return
+    assert [e[0] for e in often.evaluations] == [0, 40, 80, 120, 160]
+    assert [e[0] for e in rare.evaluations] == [0, 160]
+    assert os.path.getsize(often.outputs["learning curve"]) > 10_000
+    curve = np.loadtxt(often.outputs["evaluations CSV"], delimiter=",", skiprows=1)
+    np.testing.assert_allclose(curve, np.array(often.evaluations))
 
 
 # the MPC actor waits for actor_starts; the run ends before it
@@ -142,8 +142,8 @@ def test_critic_targets_move_before_the_mpc_actor_starts(script, tmp_path, monke
     for target, critic in zip(targets, online):  # the targets lag the critics (τ = 0.005, 19 updates)
         lag = max((t - c).abs().max().item() for t, c in zip(target["module"].parameters(), critic["module"].parameters()))
         assert 0.0 < max_change(target) < lag
-    assert result["theta"] == result["theta_initial"]  # the MPC actor has not moved yet
-    assert result["policy_gradients"] == 0
+    assert result.theta == result.theta_initial  # the MPC actor has not moved yet
+    assert result.policy_gradients == 0
 
 
 def test_mlp_actor_starts_at_learning_starts(tmp_path, monkeypatch):
@@ -159,24 +159,24 @@ def test_mlp_actor_starts_at_learning_starts(tmp_path, monkeypatch):
 def test_mlp_actor_baseline_linear_system(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     result = mpc_td3.main(mpc_td3.Args(env="linear_system", actor="mlp", seed=2, **TINY))
-    tags = scalars(result["run_name"])
+    tags = scalars(result.run_name)
     assert set(CLEANRL_KEYS) <= tags
     assert not any(tag.startswith(("mpc/", "theta/")) for tag in tags)
-    assert result["solves"] == 0 and np.isfinite(result["eval_return"])
+    assert result.solves == 0 and np.isfinite(result.eval_return)
 
 
 def test_mpc_td3_chain_mass_positive_theta(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     args = mpc_td3.Args(env="chain_mass", seed=1, learn=("Q", "k", "l"), theta_bounds=("l=0.03,0.04",), **TINY)
     result = mpc_td3.main(args)
-    tags = scalars(result["run_name"])
+    tags = scalars(result.run_name)
     assert set(CLEANRL_KEYS + MPC_KEYS) <= tags
-    theta = result["theta"]
+    theta = result.theta
     assert {"theta/q_diag_0", "theta/k_1_2", "theta/l_0_0"} <= tags
     values = np.array(list(theta.values()))
     assert np.all(values > 0.0)  # exp-parameterized cost weights and model parameters
     assert all(0.03 - 1e-12 <= theta[n] <= 0.04 + 1e-12 for n in theta if n.startswith("l_"))
-    assert max(abs(theta[n] - result["theta_initial"][n]) for n in theta) > 1e-5
+    assert max(abs(theta[n] - result.theta_initial[n]) for n in theta) > 1e-5
 
 
 def make_actor(transform="exp", **mpc_args):
@@ -270,7 +270,7 @@ def test_interrupted_run_keeps_its_checkpoint_and_results(script, sig, tmp_path)
     curve = np.loadtxt(os.path.join(run_dir, "evaluations.csv"), delimiter=",", skiprows=1, ndmin=2)
     assert curve[0, 0] == 0 and curve.shape[0] >= 2 and curve[-1, 0] <= checkpoint["step"]
     evaluated = script.main(script.Args(eval_model=os.path.join(run_dir, "checkpoint.cleanrl_model"), eval_episodes=1))
-    assert evaluated["theta"] == pytest.approx(checkpoint["theta"]) and np.isfinite(evaluated["eval_return"])
+    assert evaluated.theta == pytest.approx(checkpoint["theta"]) and np.isfinite(evaluated.eval_return)
 
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
@@ -279,10 +279,10 @@ def test_theta_lr_decay_reaches_zero_at_the_budget(script, tmp_path, monkeypatch
     to 0 at total_timesteps (last update at step 158 of 160, actor_starts 100: 1/30 of it is left)."""
     monkeypatch.chdir(tmp_path)
     decayed = script.main(script.Args(env="linear_system", seed=3, theta_lr=1e-3, theta_lr_decay=True, **TINY))
-    saved = torch.load(decayed["outputs"]["checkpoint (θ, networks)"], weights_only=True)
+    saved = torch.load(decayed.outputs["checkpoint (θ, networks)"], weights_only=True)
     lr = saved["resume"]["optimizers"]["actor_optimizer"]["param_groups"][0]["lr"]
     assert lr == pytest.approx(1e-3 * (1 - 58 / 60), rel=1e-12)
-    assert max(abs(decayed["theta"][n] - decayed["theta_initial"][n]) for n in decayed["theta"]) > 0  # θ moved
+    assert max(abs(decayed.theta[n] - decayed.theta_initial[n]) for n in decayed.theta) > 0  # θ moved
 
 
 def test_the_replay_buffer_size_is_a_task_default():

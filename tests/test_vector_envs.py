@@ -54,14 +54,14 @@ def test_the_autoreset_step_is_not_stored(num_envs, stored, episodes_started, tm
     # actor phase refreshes the sampled rows', see test_replay_buffer_refresh_keeps_newer_solutions)
     result = mpc_td3.main(mpc_td3.Args(num_envs=num_envs, **{**SHORT, "actor_starts": 60}))
     (rb,) = buffers
-    assert not rb.full and rb.pos == stored and result["steps"] == 60
+    assert not rb.full and rb.pos == stored and result.steps == 60
     obs, next_obs, actions = rb.obs[: rb.pos], rb.next_obs[: rb.pos], rb.actions[: rb.pos, 0]
     np.testing.assert_allclose(next_obs[:, 1], 1.1 * obs[:, 1] + 0.2 * actions, rtol=0, atol=1e-12)
     noise = next_obs[:, 0] - (0.9 * obs[:, 0] + 0.35 * obs[:, 1] + 0.0813 * actions)
     assert np.all((noise >= -0.1 - 1e-12) & (noise <= 1e-12))
     assert not np.any(np.all(next_obs == S0, axis=1))  # no transition into a reset state
     assert np.all(obs == S0, axis=1).sum() == episodes_started
-    assert len(result["episode_returns"]) == 8
+    assert len(result.episode_returns) == 8
     assert np.all(rb.warm["sol"]["kind"][: rb.pos] == 0) and np.all(rb.warm["next_sol"]["kind"][: rb.pos] == 0)  # V
     # a transition's s' is the next stored transition's s in its env: the warm start at s' is that solve's
     same = np.flatnonzero(np.all(next_obs[:-num_envs] == obs[num_envs:], axis=1))
@@ -76,21 +76,21 @@ def test_two_envs_train_end_to_end(script, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     result = script.main(script.Args(env="linear_system", seed=3, num_envs=2, **TINY))
     printed = capsys.readouterr().out
-    assert result["steps"] == 160 and [e[0] for e in result["evaluations"]] == [0, 100, 160]
-    assert result["policy_gradients"] == 29 * 4
-    theta, theta0 = np.array(list(result["theta"].values())), np.array(list(result["theta_initial"].values()))
+    assert result.steps == 160 and [e[0] for e in result.evaluations] == [0, 100, 160]
+    assert result.policy_gradients == 29 * 4
+    theta, theta0 = np.array(list(result.theta.values())), np.array(list(result.theta_initial.values()))
     assert np.all(np.isfinite(theta)) and np.max(np.abs(theta - theta0)) > 1e-4
-    assert np.isfinite(result["eval_return"]) and result["solves"] >= 160
+    assert np.isfinite(result.eval_return) and result.solves >= 160
     # the progress: the phases, and each phase's expected duration after ESTIMATE_AFTER of its steps
     assert "phases collecting (steps 0-50), critic warm-up (steps 51-100), MPC actor updates (steps 101-159)" in printed
     assert "collecting: " in printed and f"over its first {training_support.ESTIMATE_AFTER}" in printed, printed
     assert "critic warm-up: " in printed and "MPC actor updates: " in printed and "more steps" in printed
-    assert set(result["phase_steps"]) == {"collecting", "critic warm-up", "MPC actor updates"}
-    assert sum(result["phase_steps"].values()) == 160
+    assert set(result.phase_steps) == {"collecting", "critic warm-up", "MPC actor updates"}
+    assert sum(result.phase_steps.values()) == 160
     if script is mpc_td3:
         asynchronous = script.main(script.Args(env="linear_system", seed=3, num_envs=2, async_envs=True, **TINY))
-        assert asynchronous["theta"] == result["theta"] and asynchronous["evaluations"] == result["evaluations"]
-        assert asynchronous["episode_returns"] == result["episode_returns"]
+        assert asynchronous.theta == result.theta and asynchronous.evaluations == result.evaluations
+        assert asynchronous.episode_returns == result.episode_returns
 
 
 @pytest.mark.parametrize("script, stop_after", [(mpc_td3, 14), (mpc_ddpg, 46)], ids=["td3-at-episode-end", "ddpg"])
@@ -102,10 +102,10 @@ def test_two_envs_resume_equals_the_uninterrupted_run(script, stop_after, tmp_pa
     args = dict(SHORT, num_envs=2)
     full = script.main(script.Args(**args))
     stopped = script.main(script.Args(**args, async_envs=script is mpc_td3), stop_after=stop_after)
-    assert stopped["interrupted"] and stopped["steps"] == stop_after
-    state = torch.load(stopped["outputs"]["checkpoint (θ, networks)"], weights_only=True)["resume"]
+    assert stopped.interrupted and stopped.steps == stop_after
+    state = torch.load(stopped.outputs["checkpoint (θ, networks)"], weights_only=True)["resume"]
     assert state["autoreset"].tolist() == ([True, True] if stop_after == 14 else [False, False])
-    same_run(script.main(script.Args(resume=f"runs/{stopped['run_name']}")), full)
+    same_run(script.main(script.Args(resume=f"runs/{stopped.run_name}")), full)
 
 
 def filled_buffer(seed: int):
@@ -196,9 +196,9 @@ def test_actor_phase_refreshes_the_solved_rows(script, tmp_path, monkeypatch):
     monkeypatch.setattr(script, "ReplayBuffer", Recording)
     result = script.main(script.Args(**SHORT))
     sides = [side for side, _ in calls]
-    actor_phase = result["steps"] - SHORT["actor_starts"] - 1  # steps > actor_starts that update
+    actor_phase = result.steps - SHORT["actor_starts"] - 1  # steps > actor_starts that update
     assert sides.count("next_sol") == actor_phase
-    assert sides.count("sol") * SHORT["batch_size"] == result["policy_gradients"] > 0
+    assert sides.count("sol") * SHORT["batch_size"] == result.policy_gradients > 0
     sampled = None
     for side, rows in calls:
         if side == "sample":
