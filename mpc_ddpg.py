@@ -35,9 +35,9 @@ import tyro
 import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
-from rl_common import (Episodes, EvalResult, MPCStats, RunFolder, TargetMPCActor, TrainResult, envs_state, evaluate,
-                       evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, validate_args,
-                       with_task_defaults)
+from rl_common import (BoundedTheta, Episodes, EvalResult, MPCStats, RunFolder, TargetMPCActor, TrainResult, envs_state,
+                       evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args,
+                       validate_args, with_task_defaults)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -193,32 +193,18 @@ class Actor(nn.Module):
             target_param.data.copy_(tau * param.data + (1 - tau) * target_param.data)
 
 
-class MPCActor(nn.Module):
-    """π_θ(s) = u0*(s; θ), θ = transform(theta_raw); the optimizer acts on theta_raw.
+class MPCActor(BoundedTheta):
+    """π_θ(s) = u0*(s; θ), the first action of the MPC at the observation's state.
 
-    The task's positive groups (RL_DEFAULTS.positive) use θ = exp(raw) or raw², the others θ = raw.
-    Box bounds are kept by projecting raw after each optimizer step. The task's mpc_inputs turns
-    each observation into the MPC's state and stage parameters. warm_starts: one Solution per row.
+    θ = transform(theta_raw), the optimizer acts on theta_raw (rl_common.BoundedTheta: the task's
+    positive groups, RL_DEFAULTS.positive, through exp or square; --theta-bounds by projection).
+    The task's mpc_inputs turns each observation into the MPC's state and stage parameters.
+    warm_starts: one Solution per row.
     """
 
     def __init__(self, layer: MPCLayer, task: str, transform: str, bounds: tuple[str, ...]):
-        super().__init__()
-        mpc = layer.mpc
-        self.layer, self.task, self.transform, self.names = layer, task, transform, mpc.theta_names
-        sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
-        group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
-        self.register_buffer("positive", torch.tensor(np.isin(group, envs.rl_defaults(task).positive)))
-        lb, ub = np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf)
-        for bound in bounds:
-            name, values = bound.split("=")
-            entries = np.flatnonzero((group == name) | (np.array(self.names) == name))
-            if entries.size == 0:
-                raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {self.names}")
-            lb[entries], ub[entries] = (float(v) for v in values.split(","))
-        theta0 = torch.as_tensor(mpc.theta, dtype=torch.float64)
-        self.register_buffer("raw_lb", self._raw(torch.as_tensor(lb)))
-        self.register_buffer("raw_ub", self._raw(torch.as_tensor(ub)))
-        self.theta_raw = nn.Parameter(torch.clamp(self._raw(theta0), self.raw_lb, self.raw_ub))
+        super().__init__(layer.mpc, envs.rl_defaults(task).positive, transform, bounds)
+        self.layer, self.task = layer, task
         self.last_success = None
 
     @property
@@ -232,24 +218,6 @@ class MPCActor(nn.Module):
     @property
     def n_degenerate(self):
         return self.layer.n_degenerate
-
-    def _raw(self, theta):
-        if self.transform == "exp":
-            positive_raw = torch.log(theta.clamp(min=0.0))
-        else:
-            positive_raw = torch.sqrt(theta.clamp(min=0.0))
-        return torch.where(self.positive, positive_raw, theta)
-
-    def theta(self):
-        raw = self.theta_raw
-        return torch.where(self.positive, torch.exp(raw) if self.transform == "exp" else raw**2, raw)
-
-    def theta_by_name(self):
-        return dict(zip(self.names, self.theta().detach().numpy().tolist()))
-
-    def project(self):
-        with torch.no_grad():
-            self.theta_raw.copy_(torch.clamp(self.theta_raw, self.raw_lb, self.raw_ub))
 
     def mpc_inputs(self, obs):
         """Observations (B, n_obs) -> the MPC's states (B, nx) and stage parameters (B, N + 1, n) or None."""

@@ -4,7 +4,9 @@ The scripts keep what a user copies and changes: Args, make_env/make_mpc, the ne
 and MPC actors and the whole training loop. This module holds the rest:
 
 - the actors' common interface (`Policy`; the MLP actor answers it trivially, so the loop has few
-  MLP/MPC branches) and the target MPC actor at the Polyak average θ' (`TargetMPCActor`);
+  MLP/MPC branches), the MPC actor's learnable θ with its transform and bounds (`BoundedTheta`,
+  the script's MPCActor builds on it) and the target MPC actor at the Polyak average θ'
+  (`TargetMPCActor`);
 - the argument checks and the task defaults (`validate_args`, `with_task_defaults`);
 - the deterministic evaluation and the learning curve (`evaluate`, `write_evaluations`,
   `plot_learning_curve`);
@@ -56,6 +58,50 @@ class Policy(Protocol):
 
     def theta_by_name(self) -> dict[str, float]:
         """θ by entry name ({} for the MLP)."""
+
+
+class BoundedTheta(nn.Module):
+    """The learnable θ of an MPC actor: θ = transform(theta_raw), and the optimizer acts on theta_raw.
+
+    The groups named in `positive` use θ = exp(raw) or θ = raw² (transform "exp" or "square"), the
+    others θ = raw. Box bounds 'name=lo,hi' per θ group or entry are kept by projecting raw after
+    each optimizer step (project)."""
+
+    def __init__(self, mpc: MPC, positive: tuple[str, ...], transform: str, bounds: tuple[str, ...]):
+        super().__init__()
+        self.transform, self.names = transform, mpc.theta_names
+        sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
+        group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
+        self.register_buffer("positive", torch.tensor(np.isin(group, positive)))
+        lb, ub = np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf)
+        for bound in bounds:
+            name, values = bound.split("=")
+            entries = np.flatnonzero((group == name) | (np.array(self.names) == name))
+            if entries.size == 0:
+                raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {self.names}")
+            lb[entries], ub[entries] = (float(v) for v in values.split(","))
+        theta0 = torch.as_tensor(mpc.theta, dtype=torch.float64)
+        self.register_buffer("raw_lb", self._raw(torch.as_tensor(lb)))
+        self.register_buffer("raw_ub", self._raw(torch.as_tensor(ub)))
+        self.theta_raw = nn.Parameter(torch.clamp(self._raw(theta0), self.raw_lb, self.raw_ub))
+
+    def _raw(self, theta):
+        if self.transform == "exp":
+            positive_raw = torch.log(theta.clamp(min=0.0))
+        else:
+            positive_raw = torch.sqrt(theta.clamp(min=0.0))
+        return torch.where(self.positive, positive_raw, theta)
+
+    def theta(self):
+        raw = self.theta_raw
+        return torch.where(self.positive, torch.exp(raw) if self.transform == "exp" else raw**2, raw)
+
+    def theta_by_name(self) -> dict[str, float]:
+        return dict(zip(self.names, self.theta().detach().numpy().tolist()))
+
+    def project(self):
+        with torch.no_grad():
+            self.theta_raw.copy_(torch.clamp(self.theta_raw, self.raw_lb, self.raw_ub))
 
 
 class TargetMPCActor(nn.Module):
