@@ -65,7 +65,9 @@ class _ParallelMixin:
         """Solve for each row of S (B, nx); results equal sequential `solve` calls.
 
         actions: None or (B, nu) (Q-problems); theta, p: one value for all, or per-sample
-        arrays (B, n_theta) / (B, n_p); p_stage: one value for all (as in `solve`) or
+        arrays (B, n_theta) / (B, n_p) (sample i is solved at row i, on either backend: each
+        solve already takes θ and p in its NLP's parameter vector, so nothing is built per
+        θ; warm starts work as for one θ); p_stage: one value for all (as in `solve`) or
         per-sample (B, N+1, n_p_stage); warm_starts: None or a list of B Solutions/None.
         workers > 1 spreads the solves over that many threads (backend "threads": CasADi's
         solvers release the GIL while they solve; each thread has its own solver instances), or
@@ -84,14 +86,23 @@ class _ParallelMixin:
             backend = choose_backend(self.solver, workers, B)
 
         def per_sample(value: Any, n: int, parse, name: str) -> list:
+            """B parameter vectors (n,): one shared by every sample (None, a dict or (n,)) or row i of
+            a (B, n) array for sample i (the solves differ only in their parameter vector P)."""
             if value is None or isinstance(value, Mapping):
                 one = parse(value)
                 return [one] * B
             arr = np.asarray(value, dtype=float)
             if arr.ndim == 2:
                 if arr.shape != (B, n):
-                    raise ValueError(f"{name} has shape {arr.shape}, expected ({B}, {n})")
+                    raise ValueError(f"{name} has shape {arr.shape}, expected ({B}, {n}): one row per state of S "
+                                     f"({B} states), or ({n},) for all of them")
+                bad_rows = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+                if bad_rows.size:
+                    raise ValueError(f"{name} contains NaN or inf in rows {bad_rows[:10].tolist()}")
                 return [parse(row) for row in arr]
+            if arr.ndim != 1:
+                raise ValueError(f"{name} has shape {arr.shape}, expected ({n},) for all states or ({B}, {n}), "
+                                 "one row per state of S")
             one = parse(arr)
             return [one] * B
 
