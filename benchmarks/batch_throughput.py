@@ -22,7 +22,15 @@ the LU of the whole KKT matrix (full_lu) because a stage block of the Riccati re
 singular. Targets (issue 11): ≥ 1000 samples/s on linear_system and ≥ 600 on chain_mass on this
 2-core machine.
 
+Column "theta": every row above passes one θ (n_theta,) for the batch ("global", the gradient
+summed over the batch); each default row is also timed with that θ repeated per sample, θ of
+shape (B, n_theta) ("per_sample", issue 27: the path of an actor whose θ a network outputs per
+observation, one gradient row per sample). The script prints the ratio of the two throughputs
+(global / per-sample) per default row: the per-sample path solves the same problems, so it should
+be ~1; a global row slower than its per-sample twin would mean the global path lost speed.
+
     python benchmarks/batch_throughput.py            # ~1 min on 2 idle cores
+    python benchmarks/batch_throughput.py --theta-comparison-only --repeats 7 --out /tmp/theta.csv
 """
 
 import os
@@ -49,13 +57,14 @@ from mpc_core import MPCLayer  # noqa: E402
 
 torch.set_num_threads(1)
 
-COLUMNS = ("task", "solver", "chosen", "jit", "workers", "backend", "batch", "forward_ms", "backward_ms", "samples_per_s", "failed",
-           "polished", "full_lu", "target")
+COLUMNS = ("task", "solver", "chosen", "jit", "workers", "backend", "theta", "batch", "forward_ms", "backward_ms",
+           "samples_per_s", "failed", "polished", "full_lu", "target")
 TARGETS = {"linear_system": 1000.0, "chain_mass": 600.0}  # samples/s (issue 11)
 DIRECT_QP = "sqp_hpipm_direct qp"
 SOLVER_VARIANTS = {DIRECT_QP: ("sqp_hpipm_direct", {"sqp_hpipm_direct.ric_alg": 0})}  # row label -> (solver, options)
 DEFAULT = "default"  # row label: no solver argument to make_mpc, no backend argument to MPCLayer
 DEFAULT_SPEEDUP_TARGET = 6.0  # issue 25: linear_system's default row ≥ 6x the ipopt row (the former default)
+GLOBAL_THETA, PER_SAMPLE_THETA = "global", "per_sample"  # column "theta": θ (n_theta,), or θ repeated (B, n_theta)
 
 
 @dataclasses.dataclass
@@ -68,6 +77,8 @@ class Args:
     """threads or processes of the parallel rows"""
     out: str = "benchmarks/results/batch_throughput.csv"
     """CSV output ("" for none)"""
+    theta_comparison_only: bool = False
+    """time only the default rows, each with one θ and with θ per sample (issue 27's comparison)"""
 
 
 def cold_states(task: str, batch: int) -> tuple[np.ndarray, dict]:
@@ -78,10 +89,15 @@ def cold_states(task: str, batch: int) -> tuple[np.ndarray, dict]:
     return np.array([env.reset(seed=i)[0] for i in range(batch)]), {"N": 10, "n_mass": 3}
 
 
-def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor) -> tuple[float, float, int, float, float]:
+def time_batch(layer: MPCLayer, S: np.ndarray, v: torch.Tensor,
+               theta_kind: str = GLOBAL_THETA) -> tuple[float, float, int, float, float]:
     """(forward s, backward s, failed solves, fraction of the samples whose active set was polished,
-    fraction whose adjoint took the LU of the whole KKT matrix instead of the Riccati recursion) of one batch."""
-    theta = torch.as_tensor(layer.mpc.theta).requires_grad_()
+    fraction whose adjoint took the LU of the whole KKT matrix instead of the Riccati recursion) of one batch,
+    with the MPC's θ as one θ (n_theta,) for the batch (GLOBAL_THETA) or repeated per sample (B, n_theta)."""
+    theta = torch.as_tensor(layer.mpc.theta)
+    if theta_kind == PER_SAMPLE_THETA:
+        theta = theta.repeat(len(S), 1)
+    theta.requires_grad_()
     obs = torch.as_tensor(S).requires_grad_()
     t0 = time.perf_counter()
     a = layer(obs, theta=theta)
@@ -108,8 +124,14 @@ def main(args: Args) -> list[dict]:
                ("chain_mass", "sqp_hpipm", None, 1, "threads"), ("chain_mass", "sqp_hpipm", None, k, "threads"),
                ("chain_mass", "sqp_hpipm", None, k, "processes"),
                ("chain_mass", "sqp_hpipm", False, 1, "threads")]
+    if args.theta_comparison_only:
+        configs = [c for c in configs if c[1] == DEFAULT]
+    # each default row's per-sample twin right after it; the order is reversed every other repeat (below), so an
+    # even number of repeats puts each twin first equally often
+    configs = [(*c, kind) for c in configs for kind in (GLOBAL_THETA, PER_SAMPLE_THETA)
+               if kind == GLOBAL_THETA or c[1] == DEFAULT]
     batches, layers = {}, {}
-    for task, solver, jit, workers, backend in configs:
+    for task, solver, jit, workers, backend, _ in configs:
         if task not in batches:
             batches[task] = cold_states(task, args.batch)
         S, size = batches[task]
@@ -119,29 +141,41 @@ def main(args: Args) -> list[dict]:
             chosen = {} if solver == DEFAULT else {"solver": name, "solver_options": options}
             layers[key] = envs.make_mpc(task, jit=jit, **chosen, **size)
             layers[key].solve(S[0])  # builds the solver (and loads or compiles its Functions)
-    v = {task: torch.as_tensor(np.random.default_rng(1).standard_normal((args.batch, layers[(task, "sqp_hpipm", None)].nu)))
-         for task in batches}
+    nu = {task: mpc.nu for (task, _, _), mpc in layers.items()}
+    v = {task: torch.as_tensor(np.random.default_rng(1).standard_normal((args.batch, nu[task]))) for task in batches}
+    for (task, _, _), mpc in layers.items():  # untimed: builds the backward's Functions, so no timed row pays for it
+        time_batch(MPCLayer(mpc), batches[task][0][:8], v[task][:8])
     times = {c: [] for c in configs}
     chosen_backend = {}
-    for _ in range(args.repeats):  # interleaved, so that a load change hits every configuration
-        for task, solver, jit, workers, backend in configs:
+    for repeat in range(args.repeats):  # interleaved, so that a load change hits every configuration
+        for task, solver, jit, workers, backend, theta_kind in (configs if repeat % 2 == 0 else configs[::-1]):
             layer = MPCLayer(layers[(task, solver, jit)], workers=workers, **({} if backend is None else {"backend": backend}))
-            times[(task, solver, jit, workers, backend)].append(time_batch(layer, batches[task][0], v[task]))
+            times[(task, solver, jit, workers, backend, theta_kind)].append(
+                time_batch(layer, batches[task][0], v[task], theta_kind))
             chosen_backend[(task, solver, jit, workers, backend)] = backend or mpc_core.choose_backend(
                 layer.mpc.solver, workers, args.batch)
     rows = []
-    for (task, solver, jit, workers, backend), ts in times.items():
+    for (task, solver, jit, workers, backend, theta_kind), ts in times.items():
         fwd, bwd, failed, polished, full_lu = (float(np.median([t[i] for t in ts])) for i in range(5))
         rows.append({"task": task, "solver": solver, "chosen": layers[(task, solver, jit)].solver,
                      "jit": "default" if jit is None else jit, "workers": workers,
-                     "backend": chosen_backend[(task, solver, jit, workers, backend)], "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
+                     "backend": chosen_backend[(task, solver, jit, workers, backend)], "theta": theta_kind,
+                     "batch": args.batch, "forward_ms": 1e3 * fwd / args.batch, "backward_ms": 1e3 * bwd / args.batch,
                      "samples_per_s": args.batch / (fwd + bwd), "failed": int(failed), "polished": polished,
                      "full_lu": full_lu, "target": TARGETS[task]})
-    print(f"{'task':14s} {'solver':23s} {'chosen':17s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'fwd ms':>8s} {'bwd ms':>8s} {'samples/s':>10s} "
-          f"{'failed':>6s} {'polished':>8s} {'full LU':>9s}   (per sample; batch {args.batch}, cold states)")
+    print(f"{'task':14s} {'solver':23s} {'chosen':17s} {'jit':8s} {'workers':>7s} {'backend':>9s} {'theta':>10s} {'fwd ms':>8s} "
+          f"{'bwd ms':>8s} {'samples/s':>10s} {'failed':>6s} {'polished':>8s} {'full LU':>9s}   (per sample; batch {args.batch}, cold states)")
     for r in rows:
-        print(f"{r['task']:14s} {r['solver']:23s} {r['chosen']:17s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['forward_ms']:8.3f} "
-              f"{r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} {r['full_lu']:9.0%}")
+        print(f"{r['task']:14s} {r['solver']:23s} {r['chosen']:17s} {str(r['jit']):8s} {r['workers']:7d} {r['backend']:>9s} {r['theta']:>10s} "
+              f"{r['forward_ms']:8.3f} {r['backward_ms']:8.3f} {r['samples_per_s']:10.0f} {r['failed']:6d} {r['polished']:8.0%} "
+              f"{r['full_lu']:9.0%}")
+    for r in rows:  # issue 27: one θ for the batch against the same θ repeated per sample, same process, interleaved
+        if r["solver"] == DEFAULT and r["theta"] == GLOBAL_THETA:
+            twin = next(t for t in rows if t["theta"] == PER_SAMPLE_THETA and t["task"] == r["task"]
+                        and t["solver"] == r["solver"] and t["workers"] == r["workers"])
+            print(f"{r['task']} default ({r['chosen']}, {r['workers']} worker(s), {r['backend']}): global θ "
+                  f"{r['samples_per_s']:.0f} samples/s, per-sample θ {twin['samples_per_s']:.0f}: "
+                  f"ratio global / per-sample {r['samples_per_s'] / twin['samples_per_s']:.3f}")
     for (task, solver, jit), mpc in layers.items():  # one untimed pass: HPIPM's iterations per cold solve
         if mpc.solver == "sqp_hpipm_direct":
             qp_iterations = 0
@@ -149,16 +183,18 @@ def main(args: Args) -> list[dict]:
                 mpc.solve(s)
                 qp_iterations += mpc._get_solver("V", mpc.solver, False).stats()["qp_iterations"]
             print(f"{task} {solver}: {qp_iterations / args.batch:.2f} HPIPM iterations per solve")
-    ipopt = next(r["samples_per_s"] for r in rows if r["task"] == "linear_system" and r["solver"] == "ipopt")
-    for r in rows:
-        if r["task"] == "linear_system" and r["solver"] == DEFAULT:
+    ipopt = next((r["samples_per_s"] for r in rows if r["task"] == "linear_system" and r["solver"] == "ipopt"), np.nan)
+    for r in rows if np.isfinite(ipopt) else []:
+        if r["task"] == "linear_system" and r["solver"] == DEFAULT and r["theta"] == GLOBAL_THETA:
             print(f"linear_system default ({r['chosen']}, {r['workers']} worker(s), {r['backend']}): "
                   f"{r['samples_per_s'] / ipopt:.1f}x the ipopt row (target ≥ {DEFAULT_SPEEDUP_TARGET:g}x)")
     library = hpipm_qp.default_library_dir() or "CasADi's build"
     print(f"HPIPM of sqp_hpipm_direct: {library} (python hpipm_qp.py --fetch gets the AVX2 build)")
     for task, target in TARGETS.items():
-        best = max(r["samples_per_s"] for r in rows if r["task"] == task)
-        base = next(r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False)
+        best = max(r["samples_per_s"] for r in rows if r["task"] == task and r["theta"] == GLOBAL_THETA)
+        base = next((r["samples_per_s"] for r in rows if r["task"] == task and r["jit"] is False), None)
+        if base is None:  # --theta-comparison-only: no baseline row
+            continue
         print(f"{task}: best {best:.0f} samples/s ({best / base:.1f}x the jit=False baseline), target {target:.0f}: "
               f"{'met' if best >= target else 'NOT met'}")
     for mpc in layers.values():
