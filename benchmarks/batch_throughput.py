@@ -27,10 +27,10 @@ summed over the batch); each default row is also timed with that θ repeated per
 shape (B, n_theta) ("per_sample", issue 27: the path of an actor whose θ a network outputs per
 observation, one gradient row per sample). The script prints the ratio of the two throughputs
 (global / per-sample) per default row: the per-sample path solves the same problems, so it should
-be ~1; a global row slower than its per-sample twin would mean the global path lost speed.
+be ~1 (a global row clearly slower than its twin would point to lost speed in the one-θ path).
 
     python benchmarks/batch_throughput.py            # ~1 min on 2 idle cores
-    python benchmarks/batch_throughput.py --theta-comparison-only --repeats 7 --out /tmp/theta.csv
+    python benchmarks/batch_throughput.py --theta-comparison-only --repeats 6 --out /tmp/theta.csv
 """
 
 import os
