@@ -143,10 +143,10 @@ def with_task_defaults(args):
 
 
 def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
-    """Checks the arguments of mpc_td3.py / mpc_ddpg.py before anything is created: exits with one
-    line naming the first bad argument and its allowed range (extra_checks: the script's own
-    (flag, ok, allowed), checked after the shared ones). Warns (one line) when the run is too short
-    for the actor to learn."""
+    """Checks the arguments of mpc_td3.py / mpc_ddpg.py / mpc_sac.py before anything is created: exits
+    with one line naming the first bad argument and its allowed range (extra_checks: the script's own
+    (flag, ok, allowed), checked after the shared ones; --learning-rate and --exploration-noise only
+    if the script has them). Warns (one line) when the run is too short for the actor to learn."""
     checks = [
         ("--seed", args.seed >= 0, "≥ 0"),
         ("--horizon", args.horizon is None or args.horizon >= 1, "≥ 1"),
@@ -156,13 +156,13 @@ def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
         ("--workers", args.workers is None or args.workers >= 1, "≥ 1"),
         ("--num-envs", args.num_envs >= 1, "≥ 1"),
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
-        ("--learning-rate", args.learning_rate > 0, "> 0"),
+        *([("--learning-rate", args.learning_rate > 0, "> 0")] if hasattr(args, "learning_rate") else []),
         ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
         ("--buffer-size", args.buffer_size is None or args.buffer_size >= 1, "≥ 1"),
         ("--gamma", args.gamma is None or 0 <= args.gamma <= 1, "in [0, 1]"),
         ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
         ("--batch-size", args.batch_size >= 1, "≥ 1"),
-        ("--exploration-noise", args.exploration_noise >= 0, "≥ 0"),
+        *([("--exploration-noise", args.exploration_noise >= 0, "≥ 0")] if hasattr(args, "exploration_noise") else []),
         ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
         ("--actor-starts", args.actor_starts >= 0, "≥ 0"),
         ("--policy-frequency", args.policy_frequency >= 1, "≥ 1"),
@@ -187,7 +187,7 @@ def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     total = with_task_defaults(args).total_timesteps
-    starts, flag = (max(args.actor_starts, args.learning_starts), "--actor-starts") if args.actor == "mpc" \
+    starts, flag = (max(args.actor_starts, args.learning_starts), "--actor-starts") if args.actor != "mlp" \
         else (args.learning_starts, "--learning-starts")
     if args.eval_model is None and 0 < total <= starts + 1:  # the actor updates at steps > starts
         print(f"warning: --total-timesteps {total} ≤ {flag} {starts} + 1: the {args.actor.upper()} actor is never "
@@ -301,7 +301,7 @@ def evaluate_saved_model(path: str, episodes: int, seed: int, script: str, args_
                                           eval_seed=seed))
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
-    if actor.mpc is not None:  # θ by name (the MPC's layer holds no weights)
+    if actor.mpc is not None and not getattr(actor, "load_by_state_dict", False):  # θ by name (the MPC's layer holds no weights)
         theta = torch.as_tensor([checkpoint["theta"][name] for name in actor.names], dtype=torch.float64)
         actor.theta_raw.data.copy_(actor._raw(theta))
     else:
