@@ -47,8 +47,8 @@ import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MPCStats, RunFolder, TrainResult, envs_state, evaluate,
-                       evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, validate_args,
-                       with_task_defaults)
+                       evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, theta_entry_groups,
+                       validate_args, with_task_defaults, with_theta_bounds)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -319,19 +319,10 @@ class MPCActor(MPCInputs, BoundedTheta):
 def theta_box(mpc, positive: tuple[str, ...], bounds: tuple[str, ...], scale: float) -> tuple[np.ndarray, np.ndarray]:
     """The θ box of --actor mpc-param: the bounds 'name=lo,hi' where given, else around θ0 (see --param-box-scale)."""
     theta0 = np.asarray(mpc.theta, dtype=float)
-    sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
-    group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
-    is_positive = np.isin(group, positive)
+    is_positive = np.isin(theta_entry_groups(mpc), positive)
     half = (scale - 1.0) / 2.0 * np.maximum(np.abs(theta0), 1.0)
-    lo = np.where(is_positive, theta0 / scale, theta0 - half)
-    hi = np.where(is_positive, theta0 * scale, theta0 + half)
-    for bound in bounds:
-        name, values = bound.split("=")
-        entries = np.flatnonzero((group == name) | (np.array(mpc.theta_names) == name))
-        if entries.size == 0:
-            raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {mpc.theta_names}")
-        lo[entries], hi[entries] = (float(v) for v in values.split(","))
-    return lo, hi
+    return with_theta_bounds(mpc, bounds, np.where(is_positive, theta0 / scale, theta0 - half),
+                             np.where(is_positive, theta0 * scale, theta0 + half))
 
 
 class ParamActor(MPCInputs, nn.Module):

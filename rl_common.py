@@ -60,6 +60,25 @@ class Policy(Protocol):
         """θ by entry name ({} for the MLP)."""
 
 
+def theta_entry_groups(mpc: MPC) -> np.ndarray:
+    """The θ group of each entry of the flat θ, (n_θ,) of str (e.g. "A" for the entry A_0_1)."""
+    sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
+    return np.repeat(list(sizes), list(sizes.values()))
+
+
+def with_theta_bounds(mpc: MPC, bounds: tuple[str, ...], lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of lo, hi (n_θ,) with each 'name=lo,hi' of --theta-bounds set on its θ group or entry;
+    ValueError naming a name the MPC does not have."""
+    group, lo, hi = theta_entry_groups(mpc), np.array(lo, dtype=float), np.array(hi, dtype=float)
+    for bound in bounds:
+        name, values = bound.split("=")
+        entries = np.flatnonzero((group == name) | (np.array(mpc.theta_names) == name))
+        if entries.size == 0:
+            raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {mpc.theta_names}")
+        lo[entries], hi[entries] = (float(v) for v in values.split(","))
+    return lo, hi
+
+
 class BoundedTheta(nn.Module):
     """The learnable θ of an MPC actor: θ = transform(theta_raw), and the optimizer acts on theta_raw.
 
@@ -70,16 +89,8 @@ class BoundedTheta(nn.Module):
     def __init__(self, mpc: MPC, positive: tuple[str, ...], transform: str, bounds: tuple[str, ...]):
         super().__init__()
         self.transform, self.names = transform, mpc.theta_names
-        sizes = {name: np.size(value) for name, value in mpc.unflatten(mpc.theta).items()}
-        group = np.repeat(list(sizes), list(sizes.values()))  # θ group of each entry
-        self.register_buffer("positive", torch.tensor(np.isin(group, positive)))
-        lb, ub = np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf)
-        for bound in bounds:
-            name, values = bound.split("=")
-            entries = np.flatnonzero((group == name) | (np.array(self.names) == name))
-            if entries.size == 0:
-                raise ValueError(f"--theta-bounds {bound!r}: no θ entry or group named {name!r} in {self.names}")
-            lb[entries], ub[entries] = (float(v) for v in values.split(","))
+        self.register_buffer("positive", torch.tensor(np.isin(theta_entry_groups(mpc), positive)))
+        lb, ub = with_theta_bounds(mpc, bounds, np.full(mpc.n_theta, -np.inf), np.full(mpc.n_theta, np.inf))
         theta0 = torch.as_tensor(mpc.theta, dtype=torch.float64)
         self.register_buffer("raw_lb", self._raw(torch.as_tensor(lb)))
         self.register_buffer("raw_ub", self._raw(torch.as_tensor(ub)))
