@@ -30,10 +30,8 @@ from .solution import Solution
 if TYPE_CHECKING:
     from .mpc import MPC
 
-# Parallel batches (MPC.solve_batch, MPC.policy_vjps_batch): threads, or worker processes forked from
-# this one. Processes pay where Python holds the GIL for most of an item's time (sqp_hpipm_direct, the
-# full-LU backward: linear_system's batch 1.5x as fast on 2 processes, 1.1x on 2 threads), not where
-# CasADi's solvers release it (sqp_hpipm on chain_mass: threads were faster) or items are cheap.
+# Parallel batches (MPC.solve_batch, MPC.policy_vjps_batch): threads, or worker processes forked from this
+# one, which pay where Python holds the GIL for most of an item's time (docs/fast_by_default.md)
 PARALLEL_BACKENDS = ("threads", "processes")
 AUTO_BACKEND = "auto"  # backend="auto", the default of batches: choose_backend picks one of PARALLEL_BACKENDS per batch
 # choose_backend: batches of sqp_hpipm_direct solves this large go to worker processes. Measured (MPCLayer forward +

@@ -22,12 +22,8 @@ if TYPE_CHECKING:
 
 SOLVERS = ("ipopt", "fatrop", "sqp_hpipm", "sqp_hpipm_direct")  # names accepted by MPC(..., solver=...)
 AUTO_SOLVER = "auto"  # MPC(..., solver="auto"), the default: choose_solver picks one of SOLVERS from the OCP
-# choose_solver: an OCP with N·nx at least this takes sqp_hpipm_direct, smaller ones sqp_hpipm (whose loop in C
-# wins where the QPs are cheap). Nonlinear, measured (benchmarks/acados_comparison.py, sqp_hpipm_builds.py; ms per
-# warm solve): chain_mass n_mass 3 N 40 (N·nx 360) 1.79 direct vs 1.91 sqp_hpipm with CasADi's HPIPM build
-# (1.27 with the AVX2 build), n_mass 5 (840) 9.3 vs 10.9; n_mass 3 N 10 (90, the main job's) in two threads
-# 1.89 vs 1.12. QPs (one SQP iteration), MPCLayer forward + backward of 32 cold states, 2 threads, samples/s
-# direct vs sqp_hpipm: linear_system N 10 (N·nx 20) 1064 vs 1419, N 40 (80) 540 vs 465; hvac (96) 590 vs 185.
+# choose_solver: an OCP with N·nx at least this takes sqp_hpipm_direct, smaller ones sqp_hpipm, whose loop
+# in C wins where the QPs are cheap (measured: docs/fast_by_default.md, the constants behind the choices)
 DIRECT_MIN_HORIZON_STATES = 200  # nonlinear OCPs
 DIRECT_MIN_HORIZON_STATES_QP = 40  # QPs
 DEFAULT_TOL = 1e-8  # NLP convergence tolerance (KKT residual, problem units)
@@ -35,9 +31,9 @@ DEFAULT_MAX_ITER = 200  # NLP iteration limit
 WARM_MU_INIT = 1e-6  # IPOPT initial barrier parameter for warm-started solves
 HPIPM_TOL = 1e-8  # residual tolerances of HPIPM's QP solves inside sqp_hpipm (at most MPC tol)
 HPIPM_MODE = "speed"  # HPIPM's preset: "speed_abs", "speed", "balance" or "robust"
-HPIPM_MU0 = 1.0  # HPIPM's initial barrier parameter in sqp_hpipm_direct (option "sqp_hpipm_direct.mu0"); HPIPM
-# iterations per QP at 1 and 1e2: linear_system's cold V-solves 16.2 and 18.3, its cold Q-solves 16.9 and 18.9
-# (some QPs stop at HPIPM's limit of 100 at 1e2), closed-loop V-solves of hvac 15.2 and 16.2, chain_mass 3.3 and 3.9
+# HPIPM's initial barrier parameter in sqp_hpipm_direct (option "sqp_hpipm_direct.mu0"): fewer iterations
+# than 1e2 on every task measured (docs/fast_by_default.md)
+HPIPM_MU0 = 1.0
 DIRECT_OPTIONS = ("sqp_hpipm_direct.library_dir", "sqp_hpipm_direct.mu0",
                   "sqp_hpipm_direct.ric_alg")  # solver_options of sqp_hpipm_direct
 # IPOPT's statuses that we accept as a solution.
@@ -45,10 +41,8 @@ IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 # Bounded solves (MPC option time_limit). Each solver call ends within the limit: IPOPT by its max_wall_time,
 # sqp_hpipm by an iteration callback (compiled C, ~free), sqp_hpipm_direct by its own loop, and the solvers
 # in GUARDED_SOLVERS, which have no time limit of their own, by running in a guard process that is killed
-# and replaced when a call overruns (fatrop: on a NaN evaluation at its starting point it loops forever,
-# whatever its max_iter; measured on a 1-state OCP, CasADi 3.8.2).
-DEFAULT_TIME_LIMIT = 10.0  # wall-time limit of one solver call [s]: ~100x the slowest cold solve measured
-# here (chain_mass n_mass 6, N 40, IPOPT: 0.1-0.16 s), ~1000x a closed-loop warm solve (1.5-9 ms)
+# and replaced when a call overruns (fatrop can loop forever on a NaN at its start; docs/bounded_solves.md).
+DEFAULT_TIME_LIMIT = 10.0  # wall-time limit of one solver call [s]: ~100x the slowest cold solve measured here
 GUARDED_SOLVERS = ("fatrop",)
 
 

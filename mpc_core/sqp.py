@@ -69,9 +69,7 @@ class _StructuredSQP:
         # x_0 (= s) and, in the Q-problem, u_0 (= a) are not HPIPM variables (nx_0 = 0): their
         # step δ = (s, a) - (x_0, u_0) is known, so it moves into b_0, r_0 and the bounds of stage
         # 0's rows, and the multipliers of x_0 = s and u_0 = a come from the QP's stationarity in
-        # them. As boxes with equal bounds they cost HPIPM many more iterations: on linear_system's
-        # cold QPs 35.5 instead of 18.3 per V-solve (mu0 1: 17.0 instead of 16.2) and 100, HPIPM's
-        # limit, instead of 18 per Q-solve; on hvac's closed-loop V-solves 59 instead of 22.
+        # them (as boxes with equal bounds they cost HPIPM 2-5x the iterations; docs/fast_by_default.md)
         fixed = np.concatenate([prob.idx_x[0], np.asarray(prob.idx_u[0])[:np.asarray(prob.idx_a).size]]).astype(int)
         is_fixed = np.zeros(prob.nw, bool)
         is_fixed[fixed] = True
