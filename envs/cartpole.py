@@ -167,18 +167,11 @@ def make_mpc(N: int = 40, solver: str = DEFAULT_SOLVER, learn: Sequence[str] = (
 RL_DEFAULTS = TaskDefaults(
     learn=("q_diag", "r", "m", "l"),
     positive=tuple(THETA_INITIAL),  # weights, pole mass and length
-    # relative steps of 0.01 % on the exp-parameterized θ, decaying to 0 (the critic's policy gradient turns
-    # against the return after ~500 actor updates, benchmarks/policy_gradient_check.py). mpc_td3.py seed 1,
-    # final evaluation (untrained −19.02): −18.13, every evaluation better than the last (1e-3 constant,
-    # seeds 1-3: −21.2, −17.73, −22.77). One seed.
-    theta_lr=1e-4,
+    # relative steps of 0.03 % decaying to 0: the critic stays right here, the step limits the gain (docs/defaults.md#cartpole)
+    theta_lr=3e-4,
     theta_lr_decay=True,
     total_timesteps=3000,  # 30 episodes
-    # 1 s of prediction swings up as well as 2 s at 60 % of the time (seeds 1-5: return −18.80 ± 0.31
-    # vs −18.99 ± 0.35, 0.72 vs 1.25 s per episode; benchmarks/cartpole_untrained.py --horizon 20 / 40)
-    horizon=20,
-    # α = 1e-2: at 1e-5 m and l did not move in 30 episodes (final evaluation 17.6969 vs the initial θ's 17.6977).
-    # mpc_q_learning.py --env cartpole --seed S, final evaluation against the initial θ on the same held-out
-    # episode, seeds 1-3: 17.651 vs 17.698, 17.713 vs 17.788, 17.670 vs 17.726 (-0.3 to -0.4 %); l 0.8 -> 0.835
+    horizon=20,  # 1 s of prediction swings up as well as 2 s, at 60 % of the time (docs/defaults.md#cartpole)
+    # α = 1e-2: at 1e-5 m and l do not move in 30 episodes; seeds 1-3 gain 0.3-0.4 % (docs/defaults.md#cartpole)
     q_learning=QLearningDefaults(horizon=20, learning_rate=1e-2, learn=("m", "l")),
 )

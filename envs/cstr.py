@@ -218,17 +218,13 @@ def make_mpc(N: int = 20, solver: str = "auto",
 RL_DEFAULTS = TaskDefaults(
     learn=("q", "r", "E_R", "heat_of_reaction", "backoff"),
     positive=("q", "r", "terminal_scale", "E_R", "heat_of_reaction"),  # weights, E/R, −ΔH (not the backoff)
-    # relative steps of 0.01 % on the exp-parameterized θ, decaying to 0 (the critic's policy gradient turns
-    # against the return after ~500 actor updates, benchmarks/policy_gradient_check.py). mpc_td3.py seed 23,
-    # evaluations (untrained −148.8) −6.17, −10.18, −9.87 at 2000/2500/3000, 26 failed solves of 74966; with
-    # 1e-3 constant E/R drifted 3.7 % in 400 updates, the solves slowed 15x and the evaluation at 2000 was −299.
+    # small steps decaying to 0: with 1e-3 constant E/R drifts and the solves slow 15x (docs/defaults.md#cstr)
     theta_lr=1e-4,
     theta_lr_decay=True,
+    # the 400 newest transitions: with 1e6 two of five seeds lose their gain after step 2000 (docs/defaults.md#cstr)
+    buffer_size=400,
     total_timesteps=3000,  # 30 episodes
     horizon=20,
-    # Q-learning is not offered: its MPC violates the temperature bound at ~95 of 100 steps per episode under
-    # the initial θ, and the TD updates of the model parameters are negligible: mpc_q_learning.py with
-    # learn=("E_R", "heat_of_reaction"), seed 1, 30 episodes, α = 1e-5 and 1e-3 alike: E/R and −ΔH unchanged to
-    # 4 digits, final evaluation 138.99 against the initial θ's 136.45 on the same held-out episode (worse)
+    # not offered: the MPC violates the bound at ~95 of 100 steps and TD barely moves θ (docs/defaults.md#cstr)
     q_learning=None,
 )

@@ -248,23 +248,13 @@ def make_mpc(N: int = FORECAST_HORIZON, solver: str = "auto",
 RL_DEFAULTS = TaskDefaults(
     learn=tuple(THETA_INITIAL),  # R, C, backoff, comfort_weight
     positive=(*TRUE_RC, "comfort_weight"),
-    # relative steps of 0.01 % on R, C and the weight, 1e-4 K on the backoff, decaying to 0: the critic's
-    # policy gradient turns against the return after ~500 actor updates (benchmarks/policy_gradient_check.py).
-    # mpc_td3.py seed 1, final evaluation (untrained −12.56, thermostat −14.57): −12.39, no comfort violation,
-    # every evaluation better than the last (1e-3 constant: −32.75; 1e-3 decaying: −17.01). One seed each.
+    # small steps decaying to 0: the critic's policy gradient turns after ~500 actor updates (docs/defaults.md#hvac)
     theta_lr=1e-4,
     theta_lr_decay=True,
     total_timesteps=3000,  # 10 episodes of N_DAYS days
     horizon=FORECAST_HORIZON,
-    # a critic that sees ~100 steps (25 h, the daily price and weather cycle) ahead instead of
-    # 10 (2.5 h, shorter than the building's time constants). Measured, 3000 steps: it does not
-    # keep TD3 from degrading the MPC (−12.56 → −32.7 at γ = 0.99, −33.8 at γ = 0.9, seeds 1, 2);
-    # the cause is open (README: TD3 on hvac and cartpole)
-    gamma=0.99,
-    # α = 1: at α = 1e-4 the back-off moved 1.5e-5 K in 30 episodes and
-    # the final evaluation equalled the initial θ's (5.2934 vs 5.2935). mpc_q_learning.py --env hvac --seed S,
-    # final evaluation against the initial θ on the same held-out day, seeds 1-3: 5.185 vs 5.294, 4.912 vs
-    # 5.023, 5.371 vs 5.485 (-2 % each), back-off -0.15 K, no comfort violation in any episode
+    gamma=0.99,  # the critic sees ~25 h ahead, the daily price and weather cycle (docs/defaults.md#hvac)
+    # α = 1: at 1e-4 the back-off does not move in 30 episodes; seeds 1-3 gain 2 % (docs/defaults.md#hvac)
     q_learning=QLearningDefaults(horizon=FORECAST_HORIZON, learning_rate=1.0, learn=("backoff",),
                                  episode_length=STEPS_PER_DAY),
 )

@@ -157,14 +157,10 @@ RL_DEFAULTS = TaskDefaults(
     learn=("V0", "b", "f", "A", "B"),
     # θ is signed and unscaled on an open-loop unstable plant: small steps
     theta_lr=1e-4,
-    # the critic's policy gradient turns against the return once the MPC has improved (step ~2000;
-    # benchmarks/policy_gradient_check.py): a decaying step keeps the gain. mpc_td3.py, seeds 1-3,
-    # final evaluation: -8.7, -9.0, -8.0 with the decay, -21.6, -15.0, -13.1 without (untrained -74.4)
+    # a decaying step keeps the gain: the critic's policy gradient turns once the MPC has improved
+    # (docs/defaults.md#theta-lr-decay)
     theta_lr_decay=True,
-    # the 400 newest transitions (4 episodes): the critic lags θ (benchmarks/critic_refit_check.py) and forgets
-    # the older policies' transitions sooner. mpc_td3.py --seed S, final evaluation, seeds 1-5: -7.00, -7.02,
-    # -7.28, -6.99, -7.81 with it, -8.56, -8.95, -8.43, -8.43, -8.93 with 1e6 (untrained -77.07); mpc_ddpg.py:
-    # -7.19, -6.65, -6.92, -6.30, -7.04 with it, -8.85, -8.77, -8.01, -7.36, -8.47 with 1e6
+    # the 400 newest transitions: the critic lags θ and forgets older policies sooner (docs/defaults.md#buffer-size)
     buffer_size=400,
     total_timesteps=3000,
     horizon=10,
@@ -175,8 +171,7 @@ RL_DEFAULTS = TaskDefaults(
         env_options={"violation_cost": "indicator", "cost_at_successor": True},
         plot_lines={"b": float(np.mean([E_LOW, E_HIGH]))},  # b_0 should learn the mean disturbance
         plot_bounds={f"x_{i}": (float(lo), float(hi)) for i, (lo, hi) in enumerate(zip(S_LB, S_UB))},
-        # the MPC is a QP (linear model in x, u; quadratic cost; linear constraints): the exact-Hessian
-        # SQP takes one iteration, HPIPM's Riccati recursion solves it (~5x faster per step than IPOPT)
+        # a QP: the exact-Hessian SQP takes one iteration, HPIPM's Riccati recursion solves it
         solver="sqp_hpipm",
     ),
 )

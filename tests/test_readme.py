@@ -124,12 +124,6 @@ def test_results_table_is_the_committed_grid(page):
     untrained, finals = grid()
     for task, (cell_untrained, cell_td3, cell_ddpg, _) in rows.items():
         assert close(re.match(NUMBER, cell_untrained).group(), untrained[task]), (page, task, cell_untrained)
-        if task == "linear_system":  # the buffer-400 runs, listed per seed in learning_at_default_budgets.md
-            budgets = (ROOT / "docs/learning_at_default_budgets.md").read_text()
-            for method, cell in (("MPC-TD3", cell_td3), ("MPC-DDPG", cell_ddpg)):
-                seeds = re.search(rf"^\| {method} \| 400 \(default now\) \| ([^|]+) \|", budgets, re.M).group(1)
-                check_final(cell, [num(v) for v in re.findall(NUMBER, seeds)], f"{page} {task} {method}", single="mean")
-            continue
         check_final(cell_td3, finals[(task, "MPC-TD3")], f"{page} {task} MPC-TD3")
         if cell_ddpg.strip() != "–":
             check_final(cell_ddpg, finals[(task, "MPC-DDPG")], f"{page} {task} MPC-DDPG")
@@ -139,7 +133,7 @@ def test_results_table_is_the_committed_grid(page):
 
 
 def test_results_table_check_catches_a_wrong_number():
-    wrong = README.replace("−18.21 ± 0.07", "−18.31 ± 0.07")
+    wrong = README.replace("−17.60 ± 0.03", "−17.70 ± 0.03")
     untrained, finals = grid()
     with pytest.raises(AssertionError):
         check_final(results_rows(wrong)["cartpole"][1], finals[("cartpole", "MPC-TD3")], "cartpole")

@@ -286,10 +286,11 @@ def test_theta_lr_decay_reaches_zero_at_the_budget(script, tmp_path, monkeypatch
 
 
 def test_the_replay_buffer_size_is_a_task_default():
-    """linear_system keeps the 400 newest transitions (RL_DEFAULTS.buffer_size, measured in envs/linear_system.py);
-    the other tasks 1e6; --buffer-size overrides; the run's buffer has that size."""
+    """linear_system and cstr keep the 400 newest transitions (RL_DEFAULTS.buffer_size, measured:
+    docs/defaults.md#buffer-size); the other tasks 1e6; --buffer-size overrides; the run's buffer has that size."""
     for script in (mpc_td3, mpc_ddpg):
         assert script.with_task_defaults(script.Args(env="linear_system")).buffer_size == 400
+        assert script.with_task_defaults(script.Args(env="cstr")).buffer_size == 400
         assert script.with_task_defaults(script.Args(env="chain_mass")).buffer_size == 1_000_000
         assert script.with_task_defaults(script.Args(env="linear_system", buffer_size=50)).buffer_size == 50
     assert envs.rl_defaults("linear_system").buffer_size == 400
