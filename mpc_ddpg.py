@@ -35,9 +35,9 @@ import tyro
 import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
-from rl_common import (BoundedTheta, Episodes, EvalResult, MPCStats, RunFolder, TargetMPCActor, TrainResult, envs_state,
-                       evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args,
-                       validate_args, with_task_defaults)
+from rl_common import (BoundedTheta, Episodes, EvalResult, MLPPolicy, MPCLayerPolicy, MPCStats, RunFolder, TargetMPCActor,
+                       TrainResult, envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs,
+                       saved_args, validate_args, with_task_defaults)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -160,11 +160,9 @@ class QNetwork(nn.Module):
         return self.fc3(x)
 
 
-class Actor(nn.Module):
+class Actor(MLPPolicy):
     """CleanRL's deterministic MLP actor, tanh-scaled to the action bounds. It answers the MPC
     actor's interface (rl_common.Policy) trivially: no MPC, no Solutions, no θ."""
-
-    mpc, n_degenerate = None, 0
 
     def __init__(self, env):
         super().__init__()
@@ -173,27 +171,16 @@ class Actor(nn.Module):
         self.fc_mu = nn.Linear(256, np.prod(env.action_space.shape))
         self.register_buffer("action_scale", torch.tensor((env.action_space.high - env.action_space.low) / 2.0, dtype=torch.float32))
         self.register_buffer("action_bias", torch.tensor((env.action_space.high + env.action_space.low) / 2.0, dtype=torch.float32))
-        self.last_success, self.last_solutions = None, []
 
     def forward(self, x, warm_starts=None):
         x = F.relu(self.fc1(x.float()))
         x = F.relu(self.fc2(x))
         x = torch.tanh(self.fc_mu(x))
-        self.last_success, self.last_solutions = torch.ones(x.shape[0], dtype=torch.bool), [None] * x.shape[0]
+        self.record_batch(x.shape[0])
         return x * self.action_scale + self.action_bias
 
-    def project(self):
-        pass
 
-    def theta_by_name(self):
-        return {}
-
-    def polyak_update(self, actor, tau: float):
-        for param, target_param in zip(actor.parameters(), self.parameters()):
-            target_param.data.copy_(tau * param.data + (1 - tau) * target_param.data)
-
-
-class MPCActor(BoundedTheta):
+class MPCActor(MPCLayerPolicy, BoundedTheta):
     """π_θ(s) = u0*(s; θ), the first action of the MPC at the observation's state.
 
     θ = transform(theta_raw), the optimizer acts on theta_raw (rl_common.BoundedTheta: the task's
@@ -206,24 +193,6 @@ class MPCActor(BoundedTheta):
         super().__init__(layer.mpc, envs.rl_defaults(task).positive, transform, bounds)
         self.layer, self.task = layer, task
         self.last_success = None
-
-    @property
-    def mpc(self):
-        return self.layer.mpc
-
-    @property
-    def last_solutions(self):
-        return self.layer.last_solutions
-
-    @property
-    def n_degenerate(self):
-        return self.layer.n_degenerate
-
-    def mpc_inputs(self, obs):
-        """Observations (B, n_obs) -> the MPC's states (B, nx) and stage parameters (B, N + 1, n) or None."""
-        inputs = [envs.mpc_inputs(self.task, row, self.layer.mpc.N) for row in obs.double().numpy()]
-        p_stage = None if inputs[0][1] is None else np.stack([p for _, p in inputs])
-        return torch.as_tensor(np.stack([state for state, _ in inputs])), p_stage
 
     def forward(self, obs, warm_starts=None, theta=None):
         states, p_stage = self.mpc_inputs(obs)

@@ -46,7 +46,7 @@ import tyro
 import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
-from rl_common import (BoundedTheta, Episodes, EvalResult, MPCStats, RunFolder, TrainResult, envs_state, evaluate,
+from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, envs_state, evaluate,
                        evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, theta_entry_groups,
                        validate_args, with_task_defaults, with_theta_bounds)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
@@ -260,26 +260,12 @@ class Actor(ActionBox):
         return {}
 
 
-class MPCInputs:
-    """The MPC part shared by the two MPC actors: the task's mpc_inputs per observation and the layer's last solves."""
-
-    @property
-    def mpc(self):
-        return self.layer.mpc
-
-    @property
-    def last_solutions(self):
-        return self.layer.last_solutions
-
-    @property
-    def n_degenerate(self):
-        return self.layer.n_degenerate
+class MPCInputs(MPCLayerPolicy):
+    """The MPC part shared by the two MPC actors (rl_common.MPCLayerPolicy) and their solve."""
 
     def solve(self, obs, theta, warm_starts):
         """u0*(s; θ) (B, n_u), float64; θ (n_θ,) or (B, n_θ). Sets last_success."""
-        inputs = [envs.mpc_inputs(self.task, row, self.layer.mpc.N) for row in obs.double().numpy()]
-        p_stage = None if inputs[0][1] is None else np.stack([p for _, p in inputs])
-        states = torch.as_tensor(np.stack([state for state, _ in inputs]))
+        states, p_stage = self.mpc_inputs(obs)
         actions = self.layer(states, theta=theta, warm_starts=warm_starts, p_stage=p_stage)
         self.last_success = torch.tensor([sol.success for sol in self.layer.last_solutions])
         return actions

@@ -79,6 +79,54 @@ def with_theta_bounds(mpc: MPC, bounds: tuple[str, ...], lo: np.ndarray, hi: np.
     return lo, hi
 
 
+class MLPPolicy(nn.Module):
+    """Base of an MLP actor: it answers the Policy interface trivially (no MPC, no Solutions, no θ)."""
+
+    mpc, n_degenerate = None, 0
+
+    def __init__(self):
+        super().__init__()
+        self.last_success, self.last_solutions = None, []
+
+    def record_batch(self, batch_size: int) -> None:
+        """After a forward: every sample "succeeded" and has no Solution."""
+        self.last_success, self.last_solutions = torch.ones(batch_size, dtype=torch.bool), [None] * batch_size
+
+    def project(self) -> None:
+        pass
+
+    def theta_by_name(self) -> dict[str, float]:
+        return {}
+
+    def polyak_update(self, actor: "MLPPolicy", tau: float) -> None:
+        """target ← τ·actor + (1 − τ)·target, parameter by parameter (self is the target)."""
+        for param, target_param in zip(actor.parameters(), self.parameters()):
+            target_param.data.copy_(tau * param.data + (1 - tau) * target_param.data)
+
+
+class MPCLayerPolicy:
+    """Mixin of an MPC actor that holds `layer` (an MPCLayer) and `task`: the Policy's MPC attributes
+    and the task's observation → MPC inputs."""
+
+    @property
+    def mpc(self):
+        return self.layer.mpc
+
+    @property
+    def last_solutions(self):
+        return self.layer.last_solutions
+
+    @property
+    def n_degenerate(self):
+        return self.layer.n_degenerate
+
+    def mpc_inputs(self, obs: torch.Tensor):
+        """Observations (B, n_obs) -> the MPC's states (B, nx) and stage parameters (B, N + 1, n) or None."""
+        inputs = [envs.mpc_inputs(self.task, row, self.layer.mpc.N) for row in obs.double().numpy()]
+        p_stage = None if inputs[0][1] is None else np.stack([p for _, p in inputs])
+        return torch.as_tensor(np.stack([state for state, _ in inputs])), p_stage
+
+
 class BoundedTheta(nn.Module):
     """The learnable θ of an MPC actor: θ = transform(theta_raw), and the optimizer acts on theta_raw.
 
