@@ -1,6 +1,7 @@
 """Learning curves over seeds: {task} × {method} × seeds as Ray tasks, one CSV, one PNG per task.
 
-Methods (METHODS): the MPC actor trained by TD3 and by DDPG (mpc_td3.py, mpc_ddpg.py), CleanRL's
+Methods (METHODS): the MPC actor trained by TD3, DDPG and SAC (mpc_td3.py, mpc_ddpg.py, mpc_sac.py; SAC
+also with an observation-dependent θ, `--actor mpc-param`: "MPC-SAC param"), CleanRL's
 MLP actor trained by TD3 at the same budget and at MLP_BUDGET_FACTOR × the budget
 (mpc_td3.py --actor mlp), and, on linear_system, Q-learning with the MPC as Q-function
 (mpc_q_learning.py, N = 40) on the env that TD3/DDPG see (continuous penalty violation cost
@@ -71,6 +72,7 @@ MLP_BUDGET_FACTOR = 10
 EPISODE_LENGTH = 100  # linear_system steps per episode (Q-learning counts episodes)
 UNTRAINED = "untrained MPC"
 MLP_LONG = f"MLP-TD3 {MLP_BUDGET_FACTOR}x"
+MPC_SAC_PARAM = "MPC-SAC param"  # mpc_sac.py --actor mpc-param: θ from a network of the observation
 Q_TUNED = "Q-learning annealed"  # the variant of the README that learns with the continuous penalty
 # the env TD3/DDPG see (a list: trial options round-trip through JSON)
 Q_LEARNING_ENV = {"env_kwargs": ["violation_cost=penalty", "cost_at_successor=False"]}
@@ -78,6 +80,8 @@ Q_LEARNING_ENV = {"env_kwargs": ["violation_cost=penalty", "cost_at_successor=Fa
 METHODS: dict[str, tuple[str, dict]] = {
     "MPC-TD3": ("mpc_td3", {}),
     "MPC-DDPG": ("mpc_ddpg", {}),
+    "MPC-SAC": ("mpc_sac", {}),
+    MPC_SAC_PARAM: ("mpc_sac", {"actor": "mpc-param"}),
     "MLP-TD3": ("mpc_td3", {"actor": "mlp"}),
     MLP_LONG: ("mpc_td3", {"actor": "mlp"}),
     "Q-learning": ("mpc_q_learning", {**Q_LEARNING_ENV, "progress_bar": False}),
@@ -87,7 +91,7 @@ METHODS: dict[str, tuple[str, dict]] = {
 ONLY_ON = {"Q-learning": ("linear_system",), Q_TUNED: ("linear_system",)}  # methods that apply to some tasks only
 # cheap runs' options for the smoke test (`--smoke`): short horizon, tiny batches, 1 eval episode
 SMOKE_TD3 = dict(learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1, eval_frequency=100)
-SMOKE_OPTIONS = {"mpc_td3": SMOKE_TD3, "mpc_ddpg": SMOKE_TD3, "mpc_q_learning": dict(horizon=10)}
+SMOKE_OPTIONS = {"mpc_td3": SMOKE_TD3, "mpc_ddpg": SMOKE_TD3, "mpc_sac": SMOKE_TD3, "mpc_q_learning": dict(horizon=10)}
 SMOKE_BUDGET = 200
 # rough CPU seconds per env step, to start the longest trials first
 COST_PER_STEP = {("chain_mass", "mpc"): 0.075, ("chain_mass", "mlp"): 0.006, ("linear_system", "mpc"): 0.03,
@@ -96,9 +100,9 @@ COST_PER_STEP = {("chain_mass", "mpc"): 0.075, ("chain_mass", "mlp"): 0.006, ("l
                  ("cstr", "mpc"): 0.3, ("cstr", "mlp"): 0.006}
 COST_FLOOR = 0.5  # the log-scale cost band's lower edge is at least this fraction of the mean cost
 COLUMNS = ("task", "method", "seed", "step", "eval_return", "violation", "wall_time")
-METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "Q-learning", Q_TUNED, "MLP-TD3", MLP_LONG)
-COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "Q-learning": "C2", Q_TUNED: "C5", "MLP-TD3": "C3", MLP_LONG: "C4",
-          UNTRAINED: "k"}
+METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "MPC-SAC", MPC_SAC_PARAM, "Q-learning", Q_TUNED, "MLP-TD3", MLP_LONG)
+COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "MPC-SAC": "C6", MPC_SAC_PARAM: "C7", "Q-learning": "C2", Q_TUNED: "C5",
+          "MLP-TD3": "C3", MLP_LONG: "C4", UNTRAINED: "k"}
 
 
 @dataclasses.dataclass
@@ -169,7 +173,7 @@ def make_trials(args: Args) -> list[Trial]:
 
 
 def estimated_seconds(trial: Trial) -> float:
-    kind = "q" if trial.script == "mpc_q_learning" else trial.options.get("actor", "mpc")
+    kind = "q" if trial.script == "mpc_q_learning" else trial.options.get("actor", "mpc").removesuffix("-param")
     return COST_PER_STEP.get((trial.task, kind), 0.01) * trial.steps
 
 
@@ -210,7 +214,7 @@ def scalars(run_dir: str, tag: str) -> list:
 
 
 def tensorboard_curve(run_dir: str) -> list[dict]:
-    """TD3/DDPG: the deterministic evaluations (step 0, every eval_frequency, the end)."""
+    """TD3/DDPG/SAC: the deterministic evaluations (step 0, every eval_frequency, the end)."""
     returns, violations = scalars(run_dir, "eval/episodic_return"), scalars(run_dir, "eval/constraint_violation")
     start = returns[0].wall_time
     return [{"step": r.step, "eval_return": r.value, "violation": v.value, "wall_time": r.wall_time - start}

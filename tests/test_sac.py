@@ -28,6 +28,7 @@ import envs
 import mpc_sac
 import mpc_td3
 import rl_common
+from benchmarks import learning_curves
 from mpc_core import MPCLayer
 
 TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
@@ -248,6 +249,10 @@ def test_sac_trains_logs_and_evaluates_its_saved_model(actor, tmp_path, monkeypa
         # 30 steps 100 < step < 160 with step % 2 == 0: 2 actor updates each (CleanRL's compensation), 4 samples
         assert result.policy_gradients == 29 * 2 * 4
     assert [e[0] for e in result.evaluations] == [0, 80, 160] and np.isfinite(result.eval_return)
+    # the learning-curve grid reads the same evaluations back from the run's TensorBoard events
+    curve = learning_curves.tensorboard_curve(os.path.join("runs", result.run_name))
+    assert [r["step"] for r in curve] == [0, 80, 160]
+    assert [r["eval_return"] for r in curve] == pytest.approx([e[1] for e in result.evaluations], rel=1e-6)
     for path in (result.outputs["model"], result.outputs["checkpoint (θ, networks)"]):
         loaded = mpc_sac.main(mpc_sac.Args(eval_model=path, eval_episodes=1))
         assert loaded.eval_return == pytest.approx(result.eval_return, rel=1e-6)
