@@ -36,9 +36,9 @@ import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MLPPolicy, MPCLayerPolicy, MPCStats, RunFolder, TargetMPCActor,
-                       TrainResult, envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs,
-                       saved_args, validate_args, with_task_defaults)
-from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
+                       TrainResult, ValidationGuard, envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean,
+                       restore_envs, saved_args, validate_args, with_task_defaults)
+from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the critics' input standardization (obs and action units)
@@ -124,6 +124,12 @@ class Args:
     """episodes per evaluation"""
     eval_seed: int = 10_000
     """evaluation episodes use env seeds eval_seed, eval_seed + 1, ... (the same for every run)"""
+    validation_episodes: int | None = None
+    """MPC actor: validation episodes at each evaluation once the actor learns; a θ that validates worse
+    than the best so far is put back to it and the θ step halves (0: none; None: the task's default;
+    measured: docs/defaults.md#validation-episodes)"""
+    validation_seed: int = 30_000
+    """validation episodes use env seeds validation_seed, validation_seed + 1, ... (not the evaluation's)"""
 
 
 def make_env(args: Args):
@@ -265,6 +271,9 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=args.learning_rate if mpc is None else args.theta_lr)
     networks = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf1_target": qf1_target}
     optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    # the θ guard: validates θ (own env, draws no random numbers) and puts back the best validated one
+    guard = ValidationGuard(actor, target_actor, actor_optimizer, make_env(args), args.validation_episodes,
+                            args.validation_seed) if args.validation_episodes and mpc is not None else None
 
     # the run folder: TensorBoard events, evaluations, checkpoints with the networks saved here
     run = RunFolder(SCRIPT, args, checkpoint, actor, critics={"qf1": qf1})
@@ -283,11 +292,14 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
             "replay_buffer": rb.state_dict(), **envs_state(rng, train_envs, obs, autoreset, warm_starts, pending),
             **stats.state_dict(), **run.state_dict(), **episodes.state_dict(),
+            **({"guard": guard.state_dict()} if guard is not None else {}),
             "actor_loss": actor_loss.item(), "wall_time": time.time() - start_time,
         }
 
     if checkpoint is None:
         run.add_evaluation(0, *evaluate(actor, eval_env, args.eval_episodes, args.eval_seed))  # the untrained actor
+        if guard is not None:
+            writer.add_scalar("eval/validation_return", guard.check()[0], 0)  # θ0: the best validated θ so far
         start_time = time.time()
 
         # TRY NOT TO MODIFY: start the game
@@ -306,6 +318,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
         stats.load_state_dict(state)
         run.load_state_dict(state)
         episodes.load_state_dict(state)
+        if guard is not None:
+            guard.load_state_dict(state["guard"])
         actor_loss, start_time = torch.tensor(state["actor_loss"]), time.time() - state["wall_time"]
         print(f"{run.name}: resumed at step {run.start_step} of {args.total_timesteps}")
     _, eval_return, _ = run.evaluations[-1]
@@ -327,11 +341,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
                 batch = actor(torch.as_tensor(obs[acting]), warm_starts=[warm_starts[i] for i in acting])
                 batch += torch.normal(0, (action_scale * args.exploration_noise).expand(acting.size, -1))
                 actions[acting] = batch.numpy().clip(action_low, action_high)
-            for i, sol in zip(acting, actor.last_solutions):
-                sols[i] = sol
-                if pending[i] is not None:  # obs[i] is the pending transition's s' (MPC actor only)
-                    rb.add(*pending[i], sol)
-                    pending[i] = None
+            store_pending(rb, pending, sols, acting, actor.last_solutions)  # the transitions waiting for s'
             stats.count_solves(actor.last_solutions)
             if any_multiple(global_step, acting.size, LOG_EVERY):
                 stats.log_solve(global_step, sols[acting[0]])
@@ -423,9 +433,10 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
                         actor_loss = -masked_mean(qf1(data_obs, actor_actions).view(-1), actor.last_success)
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
-                        if theta_lr_decay:
+                        if mpc is not None:  # the θ step: decaying to 0 at the budget, halved at each θ put back
                             remaining = 1.0 - (global_step - actor_starts) / max(args.total_timesteps - actor_starts, 1)
-                            actor_optimizer.param_groups[0]["lr"] = args.theta_lr * max(remaining, 0.0)
+                            actor_optimizer.param_groups[0]["lr"] = args.theta_lr * (max(remaining, 0.0) if theta_lr_decay else 1.0) \
+                                * (guard.step_scale if guard is not None else 1.0)
                         actor_optimizer.step()
                         actor.project()  # θ back into its bounds
                         stats.count_policy_gradients(actor.last_solutions, actor.n_degenerate)
@@ -453,6 +464,10 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
 
         if evaluate_now and not stats.interrupted:  # (an interrupted MPC fails every solve)
             t0 = time.perf_counter()
+            if guard is not None and global_step > actor_starts:
+                validation_return, put_back = guard.check()
+                writer.add_scalar("eval/validation_return", validation_return, global_step)
+                writer.add_scalar("eval/theta_put_back", float(put_back), global_step)
             eval_return, eval_violation = evaluate(actor, eval_env, args.eval_episodes, args.eval_seed)
             timers["evaluation"] += time.perf_counter() - t0
             run.add_evaluation(global_step, eval_return, eval_violation, training_state)  # checkpoint, CSV, best model

@@ -49,7 +49,7 @@ from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, envs_state, evaluate,
                        evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, theta_entry_groups,
                        validate_args, with_task_defaults, with_theta_bounds)
-from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, training_phases
+from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the input standardization (critics, parameter network)
@@ -530,11 +530,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
             with torch.no_grad():
                 batch, _ = actor.get_action(torch.as_tensor(obs[acting]), warm_starts=[warm_starts[i] for i in acting])
                 actions[acting] = batch.double().numpy().clip(action_low, action_high)
-            for i, sol in zip(acting, actor.last_solutions):
-                sols[i] = sol
-                if pending[i] is not None:  # obs[i] is the pending transition's s' (MPC actors only)
-                    rb.add(*pending[i], sol)
-                    pending[i] = None
+            store_pending(rb, pending, sols, acting, actor.last_solutions)  # the transitions waiting for s'
             stats.count_solves(actor.last_solutions)
             if any_multiple(global_step, acting.size, LOG_EVERY):
                 stats.log_solve(global_step, sols[acting[0]])

@@ -9,7 +9,7 @@ and MPC actors and the whole training loop. This module holds the rest:
   (`TargetMPCActor`);
 - the argument checks and the task defaults (`validate_args`, `with_task_defaults`);
 - the deterministic evaluation and the learning curve (`evaluate`, `write_evaluations`,
-  `plot_learning_curve`);
+  `plot_learning_curve`), and the MPC actor's validation guard (`ValidationGuard`);
 - saved models: `save_model` (tensors and plain values only), `load_model` (weights_only=True),
   `saved_args`, `load_checkpoint` (--resume), `evaluate_saved_model` (--eval-model);
 - the --resume state of the training envs (`envs_state`, `restore_envs`);
@@ -197,8 +197,9 @@ def with_task_defaults(args):
     task = envs.rl_defaults(args.env)
     defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
                 "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
-                "theta_lr_decay": task.theta_lr_decay, "buffer_size": task.buffer_size}
-    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
+                "theta_lr_decay": task.theta_lr_decay, "buffer_size": task.buffer_size,
+                "validation_episodes": task.validation_episodes}
+    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key, False) is None})
 
 
 def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
@@ -225,6 +226,8 @@ def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
         ("--learning-starts", args.learning_starts >= 0, "≥ 0"),
         ("--actor-starts", args.actor_starts >= 0, "≥ 0"),
         ("--policy-frequency", args.policy_frequency >= 1, "≥ 1"),
+        *([("--validation-episodes", args.validation_episodes is None or args.validation_episodes >= 0, "≥ 0"),
+           ("--validation-seed", args.validation_seed >= 0, "≥ 0")] if hasattr(args, "validation_episodes") else []),
         ("--reward-scale", args.reward_scale > 0, "> 0"),
         ("--eval-frequency", args.eval_frequency >= 1, "≥ 1"),
         ("--eval-episodes", args.eval_episodes >= 1, "≥ 1"),
@@ -272,6 +275,47 @@ def evaluate(actor: Policy, env, episodes: int, seed: int) -> tuple[float, float
         returns.append(episodic_return)
         violations.append(violation)
     return float(np.mean(returns)), float(np.mean(violations))
+
+
+class ValidationGuard:
+    """Keeps the MPC actor's θ at least as good, on validation episodes, as the best θ it has validated.
+
+    At each check (the run's evaluations once the actor learns) the actor is run on `episodes`
+    deterministic validation episodes, env seeds seed, seed + 1, ... (other than the evaluation's,
+    which stay unseen by the run). A θ that validates worse than the best so far is put back to that
+    θ (the target actor's θ' too, the optimizer's moments cleared) and the θ step size halves
+    (`step_scale`, which the training loop multiplies into the θ learning rate). The first check,
+    before the actor moves, validates θ0: the run never ends on a θ that validates worse than the
+    MPC it was given. Why: the critic's policy gradient turns against the return once the MPC has
+    improved, also with a critic refitted at fixed θ (docs/defaults.md#validation-episodes)."""
+
+    def __init__(self, actor, target_actor, optimizer, env, episodes: int, seed: int):
+        self.actor, self.target_actor, self.optimizer = actor, target_actor, optimizer
+        self.env, self.episodes, self.seed = env, episodes, seed
+        self.best_return, self.best_theta_raw = -float("inf"), actor.theta_raw.detach().clone()
+        self.step_scale, self.reverts = 1.0, 0
+
+    def check(self) -> tuple[float, bool]:
+        """Validates the actor's θ: (its mean validation return, whether θ was put back)."""
+        value, _ = evaluate(self.actor, self.env, self.episodes, self.seed)
+        if value >= self.best_return:
+            self.best_return, self.best_theta_raw = value, self.actor.theta_raw.detach().clone()
+            return value, False
+        with torch.no_grad():
+            self.actor.theta_raw.copy_(self.best_theta_raw)
+            self.target_actor.theta.copy_(self.actor.theta().detach())
+        self.optimizer.state.clear()
+        self.step_scale *= 0.5
+        self.reverts += 1
+        return value, True
+
+    def state_dict(self) -> dict:
+        return {"best_return": self.best_return, "best_theta_raw": self.best_theta_raw.clone(),
+                "step_scale": self.step_scale, "reverts": self.reverts}
+
+    def load_state_dict(self, state: dict):
+        self.best_return, self.best_theta_raw = state["best_return"], state["best_theta_raw"].clone()
+        self.step_scale, self.reverts = state["step_scale"], state["reverts"]
 
 
 def write_evaluations(path: str, evaluations: list[tuple[int, float, float]]):

@@ -185,6 +185,16 @@ class ReplayBuffer:
         return (*tensors, idx)  # the rows: their warm starts are rebuilt when needed (warm_starts)
 
 
+def store_pending(rb: ReplayBuffer, pending: list, sols: list, acting, solutions: list) -> None:
+    """After the action solve at the acting envs' obs: sols[i] = env i's Solution, and the transition
+    env i left pending (its s' is this obs; MPC actor only) is stored with it, pending[i] = None."""
+    for i, sol in zip(acting, solutions):
+        sols[i] = sol
+        if pending[i] is not None:
+            rb.add(*pending[i], sol)
+            pending[i] = None
+
+
 def replay_env(env, seed: int, episode_rng: dict | None, episode_actions: list) -> np.ndarray:
     """Brings a new training env to the checkpoint's state: the reset of the current episode (with
     the seed if it is the first, else from the env's np_random state saved before that reset) and

@@ -71,6 +71,7 @@ class TaskDefaults:
     gamma: float = 0.9
     theta_lr_decay: bool = False  # decay the θ learning rate linearly to 0 at the budget (--theta-lr-decay)
     buffer_size: int = 1_000_000  # TD3/DDPG replay buffer [transitions] (--buffer-size)
+    validation_episodes: int = 0  # TD3/DDPG: validation episodes of the θ guard, 0: none (--validation-episodes)
     positive: tuple[str, ...] = ()  # θ groups kept positive, θ = exp(raw) or raw² (the rest: θ = raw)
     theta_bounds: tuple[str, ...] = ()  # box bounds 'name=lo,hi' on θ (--theta-bounds)
     solver: str | None = None  # NLP solver (None: make_mpc's default)

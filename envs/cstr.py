@@ -223,6 +223,8 @@ RL_DEFAULTS = TaskDefaults(
     theta_lr_decay=True,
     # the 400 newest transitions: with 1e6 two of five seeds lose their gain after step 2000 (docs/defaults.md#cstr)
     buffer_size=400,
+    # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)
+    validation_episodes=5,
     total_timesteps=3000,  # 30 episodes
     horizon=20,
     # not offered: the MPC violates the bound at ~95 of 100 steps and TD barely moves θ (docs/defaults.md#cstr)

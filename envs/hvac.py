@@ -248,9 +248,11 @@ def make_mpc(N: int = FORECAST_HORIZON, solver: str = "auto",
 RL_DEFAULTS = TaskDefaults(
     learn=tuple(THETA_INITIAL),  # R, C, backoff, comfort_weight
     positive=(*TRUE_RC, "comfort_weight"),
-    # small steps decaying to 0: the critic's policy gradient turns after ~500 actor updates (docs/defaults.md#hvac)
-    theta_lr=1e-4,
+    # steps decaying to 0: the critic's policy gradient turns after ~500 actor updates at 1e-3 (docs/defaults.md#hvac)
+    theta_lr=5e-4,
     theta_lr_decay=True,
+    # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)
+    validation_episodes=5,
     total_timesteps=3000,  # 10 episodes of N_DAYS days
     horizon=FORECAST_HORIZON,
     gamma=0.99,  # the critic sees ~25 h ahead, the daily price and weather cycle (docs/defaults.md#hvac)

@@ -162,6 +162,8 @@ RL_DEFAULTS = TaskDefaults(
     theta_lr_decay=True,
     # the 400 newest transitions: the critic lags θ and forgets older policies sooner (docs/defaults.md#buffer-size)
     buffer_size=400,
+    # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)
+    validation_episodes=5,
     total_timesteps=3000,
     horizon=10,
     q_learning=QLearningDefaults(

@@ -27,12 +27,14 @@ from test_td3_ddpg import TINY
 # started (100), with a transition pending; one at 80 is at an evaluation in the first episode,
 # between learning_starts (50) and actor_starts; one at 40 (MLP actor) before learning_starts,
 # where the actions are env.action_space.sample()
-RESUME = {**TINY, "eval_frequency": 80}
+RESUME = {**TINY, "eval_frequency": 80, "validation_episodes": 2}  # with the θ guard: its state is resumed too
 
 
 def same_run(resumed, full):
     np.testing.assert_allclose(list(resumed.theta.values()), list(full.theta.values()), rtol=1e-9, atol=0)
-    assert resumed.theta != resumed.theta_initial or not resumed.theta  # (the MLP actor has no θ)
+    # θ moved (the MLP actor has none; linear_system's θ guard may have put θ back to θ0 at the last
+    # evaluation, which then tests that its state survived the resume)
+    assert resumed.theta != resumed.theta_initial or resumed.policy_gradients > 0 or not resumed.theta
     assert resumed.evaluations == full.evaluations
     assert resumed.episode_returns == full.episode_returns
     # the networks of the final checkpoints (MLP or MPC actor, critics) are equal too

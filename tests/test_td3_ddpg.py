@@ -20,11 +20,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import envs
 import mpc_ddpg
 import mpc_td3
+import rl_common
 from mpc_core import MPCLayer
 
-# tiny runs: ~150 steps, one evaluation episode, short horizon
+# tiny runs: ~150 steps, one evaluation episode, short horizon, without linear_system's θ guard (its
+# own tests: test_validation_guard_*, and the resume tests)
 TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
-            eval_frequency=100, policy_frequency=2)
+            eval_frequency=100, policy_frequency=2, validation_episodes=0)
 MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients", "mpc/sensitivity_time",
             "mpc/timeouts", "mpc/nonfinite")
 CLEANRL_KEYS = ("charts/episodic_return", "charts/SPS", "losses/qf1_loss", "losses/actor_loss", "eval/episodic_return")
@@ -294,3 +296,38 @@ def test_the_replay_buffer_size_is_a_task_default():
         assert script.with_task_defaults(script.Args(env="chain_mass")).buffer_size == 1_000_000
         assert script.with_task_defaults(script.Args(env="linear_system", buffer_size=50)).buffer_size == 50
     assert envs.rl_defaults("linear_system").buffer_size == 400
+
+
+VALIDATION = dict(validation_episodes=2, validation_seed=30_000)
+
+
+def validation_return(script, args, theta: dict) -> float:
+    """J_val(θ): the mean return of the guard's validation episodes, by an MPC actor built here at θ."""
+    args = script.with_task_defaults(args)
+    env = script.make_env(args)
+    actor, _ = script.build_actor(args, env)
+    actor.theta_raw.data.copy_(actor._raw(torch.tensor([theta[name] for name in actor.names], dtype=torch.float64)))
+    return rl_common.evaluate(actor, env, VALIDATION["validation_episodes"], VALIDATION["validation_seed"])[0]
+
+
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+def test_validation_guard_never_ends_worse_than_theta0(script, tmp_path, monkeypatch):
+    """--validation-episodes: a θ step (1e-2 on linear_system's signed θ) that ruins the MPC within
+    200 steps. Without the guard the final θ validates worse than θ0; with it, θ is put back at
+    every check where it validates worse than the best so far, so the final θ validates at least as
+    well as θ0 (J_val recomputed here by an actor of our own at the runs' final θ)."""
+    monkeypatch.chdir(tmp_path)
+    options = dict(env="linear_system", seed=1, theta_lr=1e-2, **{**TINY, "total_timesteps": 300, "validation_episodes": None})
+    guarded = script.main(script.Args(**{**options, **VALIDATION}))
+    unguarded = script.main(script.Args(**{**options, "validation_episodes": 0}))
+    base = script.Args(**options)
+    j0 = validation_return(script, base, guarded.theta_initial)
+    assert validation_return(script, base, unguarded.theta) < j0 - 1.0  # the step ruins the MPC without the guard
+    assert validation_return(script, base, guarded.theta) >= j0 - 1e-9
+    acc = EventAccumulator(glob.glob(f"runs/{guarded.run_name}/events.out.tfevents.*")[0])
+    acc.Reload()
+    put_back = [e.value for e in acc.Scalars("eval/theta_put_back")]
+    assert [e.step for e in acc.Scalars("eval/validation_return")] == [0, 200, 300] and 1.0 in put_back
+    # the guard state is in the checkpoint: the θ step halved at each put-back
+    saved = torch.load(guarded.outputs["checkpoint (θ, networks)"], weights_only=True)["resume"]["guard"]
+    assert saved["step_scale"] == 0.5 ** sum(put_back) and saved["reverts"] == sum(put_back)
