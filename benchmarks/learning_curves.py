@@ -27,7 +27,7 @@ eval_return, violation, wall_time = s since the step-0 evaluation), OUT_DIR/<tas
 over seeds; left: the return up to the budget; right: the cost −return up to 10× the budget, log-log)
 and a markdown table of the final evaluation at the budget (printed).
 
-    python benchmarks/learning_curves.py                    # the README grid: local Ray, 2 CPUs, ~80 min
+    python benchmarks/learning_curves.py                    # every method: local Ray, 2 CPUs (~80 min without SAC's)
     python benchmarks/learning_curves.py --seeds 1 2 3 4 5 --tasks linear_system
     python benchmarks/learning_curves.py --report-only      # CSV, PNGs, table from the trial JSONs
     python benchmarks/learning_curves.py --address auto     # on a running Ray cluster (ray start --head)
