@@ -13,6 +13,7 @@ import tyro
 import envs
 import mpc_ddpg
 import mpc_q_learning
+import mpc_sac
 import mpc_td3
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,6 +28,8 @@ TD3_DDPG_BAD = [
     (["--tau", "0"], "--tau must be in (0, 1]"),
     (["--buffer-size", "0"], "--buffer-size must be ≥ 1"),
     (["--policy-frequency", "0"], "--policy-frequency must be ≥ 1"),
+    (["--validation-episodes", "-1"], "--validation-episodes must be ≥ 0, got -1"),
+    (["--validation-seed", "-1"], "--validation-seed must be ≥ 0"),
     (["--eval-frequency", "0"], "--eval-frequency must be ≥ 1"),
     (["--eval-episodes", "0"], "--eval-episodes must be ≥ 1"),
     (["--learning-starts", "-1"], "--learning-starts must be ≥ 0"),
@@ -59,8 +62,11 @@ OPTIONS_BAD = [
 ]
 TD3_DDPG_BAD += OPTIONS_BAD
 Q_LEARNING_BAD += NAMES_BAD + OPTIONS_BAD
+# mpc_sac.py shares the checks (rl_common.validate_args); it has --policy-lr/--q-lr, no exploration noise, no θ guard
+SAC_BAD = [(argv, msg) for argv, msg in TD3_DDPG_BAD if argv[0] not in ("--learning-rate", "--exploration-noise", "--validation-episodes", "--validation-seed")]
 CASES = ([(mpc_td3, argv, msg) for argv, msg in TD3_DDPG_BAD + [(["--target-policy-noise", "-1"], "--target-policy-noise")]]
          + [(mpc_ddpg, argv, msg) for argv, msg in TD3_DDPG_BAD]
+         + [(mpc_sac, argv, msg) for argv, msg in SAC_BAD]
          + [(mpc_q_learning, argv, msg) for argv, msg in Q_LEARNING_BAD])
 
 

@@ -14,11 +14,12 @@ import torch
 
 import mpc_ddpg
 import mpc_q_learning
+import mpc_sac
 import mpc_td3
 import rl_common
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = {"td3": mpc_td3, "ddpg": mpc_ddpg, "q_learning": mpc_q_learning}
+SCRIPTS = {"td3": mpc_td3, "ddpg": mpc_ddpg, "sac": mpc_sac, "q_learning": mpc_q_learning}
 
 
 def load(script, path):
@@ -72,7 +73,7 @@ def mlp_model(script, path):
     return path
 
 
-@pytest.mark.parametrize("name,other", [("td3", mpc_ddpg), ("ddpg", mpc_td3), ("q_learning", mpc_td3)])
+@pytest.mark.parametrize("name,other", [("td3", mpc_ddpg), ("ddpg", mpc_td3), ("sac", mpc_td3), ("q_learning", mpc_td3)])
 def test_model_of_another_script_is_rejected(name, other, tmp_path, monkeypatch):
     path = mlp_model(other, tmp_path / "other.cleanrl_model")
     assert_exits_with_one_line(SCRIPTS[name], path, rf"not a model of {SCRIPTS[name].SCRIPT}\.py, written by {other.SCRIPT}\.py",
@@ -102,7 +103,7 @@ def test_every_torch_load_uses_weights_only():
     # (mpc_td3.py and mpc_ddpg.py through rl_common.load_model)
     shared = re.findall(r"torch\.load\(([^)]*)\)", (ROOT / "checkpointing.py").read_text())
     assert shared and all("weights_only=True" in call for call in shared), shared
-    for name, call in (("mpc_td3.py", "load_checkpoint("), ("mpc_ddpg.py", "load_checkpoint("),
+    for name, call in (("mpc_td3.py", "load_checkpoint("), ("mpc_ddpg.py", "load_checkpoint("), ("mpc_sac.py", "load_checkpoint("),
                        ("mpc_q_learning.py", "load_saved(path, flag, SCRIPT)"), ("rl_common.py", "load_saved(path, flag, script)")):
         text = (ROOT / name).read_text()
         calls = re.findall(r"torch\.load\(([^)]*)\)", text)
