@@ -158,6 +158,11 @@ class BoundedTheta(nn.Module):
     def theta_by_name(self) -> dict[str, float]:
         return dict(zip(self.names, self.theta().detach().numpy().tolist()))
 
+    def set_theta_by_name(self, theta: dict[str, float]) -> None:
+        """θ from a dict entry name -> value (as theta_by_name gives it)."""
+        with torch.no_grad():
+            self.theta_raw.copy_(self._raw(torch.as_tensor([theta[name] for name in self.names], dtype=torch.float64)))
+
     def project(self):
         with torch.no_grad():
             self.theta_raw.copy_(torch.clamp(self.theta_raw, self.raw_lb, self.raw_ub))
@@ -293,7 +298,12 @@ class ValidationGuard:
         self.actor, self.target_actor, self.optimizer = actor, target_actor, optimizer
         self.env, self.episodes, self.seed = env, episodes, seed
         self.best_return, self.best_theta_raw = -float("inf"), actor.theta_raw.detach().clone()
-        self.step_scale, self.reverts = 1.0, 0
+        self.reverts = 0  # θ put back so often
+
+    @property
+    def step_scale(self) -> float:
+        """The factor on the θ learning rate: halved at each put-back."""
+        return 0.5**self.reverts
 
     def check(self) -> tuple[float, bool]:
         """Validates the actor's θ: (its mean validation return, whether θ was put back)."""
@@ -305,17 +315,17 @@ class ValidationGuard:
             self.actor.theta_raw.copy_(self.best_theta_raw)
             self.target_actor.theta.copy_(self.actor.theta().detach())
         self.optimizer.state.clear()
-        self.step_scale *= 0.5
         self.reverts += 1
         return value, True
 
     def state_dict(self) -> dict:
+        """(step_scale follows from reverts; it is written for a reader of the checkpoint)"""
         return {"best_return": self.best_return, "best_theta_raw": self.best_theta_raw.clone(),
-                "step_scale": self.step_scale, "reverts": self.reverts}
+                "reverts": self.reverts, "step_scale": self.step_scale}
 
     def load_state_dict(self, state: dict):
         self.best_return, self.best_theta_raw = state["best_return"], state["best_theta_raw"].clone()
-        self.step_scale, self.reverts = state["step_scale"], state["reverts"]
+        self.reverts = state["reverts"]
 
 
 def write_evaluations(path: str, evaluations: list[tuple[int, float, float]]):
@@ -405,8 +415,7 @@ def evaluate_saved_model(path: str, episodes: int, seed: int, script: str, args_
     env = make_env(saved)
     actor, _ = build_actor(saved, env)
     if actor.mpc is not None and not getattr(actor, "load_by_state_dict", False):  # θ by name (the MPC's layer holds no weights)
-        theta = torch.as_tensor([checkpoint["theta"][name] for name in actor.names], dtype=torch.float64)
-        actor.theta_raw.data.copy_(actor._raw(theta))
+        actor.set_theta_by_name(checkpoint["theta"])
     else:
         actor.load_state_dict(checkpoint["actor"])
     eval_return, eval_violation = evaluate(actor, env, saved.eval_episodes, saved.eval_seed)

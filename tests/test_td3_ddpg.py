@@ -306,7 +306,7 @@ def validation_return(script, args, theta: dict) -> float:
     args = script.with_task_defaults(args)
     env = script.make_env(args)
     actor, _ = script.build_actor(args, env)
-    actor.theta_raw.data.copy_(actor._raw(torch.tensor([theta[name] for name in actor.names], dtype=torch.float64)))
+    actor.set_theta_by_name(theta)
     return rl_common.evaluate(actor, env, VALIDATION["validation_episodes"], VALIDATION["validation_seed"])[0]
 
 
