@@ -46,9 +46,9 @@ import tyro
 import envs
 from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
-from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, envs_state, evaluate,
-                       evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args, theta_entry_groups,
-                       validate_args, with_task_defaults, with_theta_bounds)
+from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, ValidationGuard,
+                       envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args,
+                       theta_entry_groups, validate_args, with_task_defaults, with_theta_bounds)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -98,6 +98,13 @@ class Args:
     actor: Literal["mpc", "mpc-param", "mlp"] = "mpc"
     """the actor: a squashed Gaussian around the MPC's action (θ learned), the MPC at θ drawn from a network's
     distribution, or CleanRL's MLP (baseline)"""
+    entropy: Literal["noise", "action"] = "noise"
+    """(--actor mpc) whose entropy SAC regularizes: of the exploration noise z ~ N(atanh(u0'), σ²) before the squash
+    (Σ log σ + const) or, SAC as written, of the squashed action (with log(1 − tanh²z)). Measured on hvac (docs/sac.md):
+    with "action", where u0 sits on an action bound (55 % of the states) the target entropy cannot be reached, so α
+    and σ grow without end (α 0.2 → 1.06, log σ −1.5 → 0.06 over 1500 updates; critic loss ×30) and the entropy's pull
+    on θ, through d atanh(y)/dy = 1/(1 − y²), does not follow the return (benchmarks/sac_gradient_split.py: cosine
+    0.29 with finite differences of the return, the critic's part 0.96)"""
     theta_transform: Literal["exp", "square"] = "exp"
     """(--actor mpc) keeps the positive θ entries positive: θ = exp(raw) or θ = raw²"""
     theta_bounds: tuple[str, ...] | None = None
@@ -153,6 +160,12 @@ class Args:
     """episodes per evaluation"""
     eval_seed: int = 10_000
     """evaluation episodes use env seeds eval_seed, eval_seed + 1, ... (the same for every run)"""
+    validation_episodes: int | None = None
+    """(--actor mpc) validation episodes at each evaluation once the actor learns; a θ that validates worse than the
+    best so far is put back to it and the θ step halves, as in mpc_td3.py (0: none; None: the task's default;
+    measured: docs/sac.md#the-grid)"""
+    validation_seed: int = 30_000
+    """validation episodes use env seeds validation_seed, validation_seed + 1, ... (not the evaluation's)"""
 
 
 def make_env(args: Args):
@@ -275,13 +288,16 @@ class MPCActor(MPCInputs, BoundedTheta):
     """a = bias + scale·tanh(z), z ~ N(atanh((u0 − bias)/scale), σ²): a squashed Gaussian whose
     location is the MPC's action u0 = u0*(s; θ) (the mean of z maps to u0 exactly), σ learned and
     state-independent (one per action entry). θ = transform(theta_raw) as in mpc_td3.py
-    (rl_common.BoundedTheta). Deterministic: u0."""
+    (rl_common.BoundedTheta). Deterministic: u0. log π: of z's Gaussian (entropy "noise", the
+    exploration noise's; it does not depend on θ or on u0) or of the squashed action a (entropy
+    "action", SAC as written; see Args.entropy)."""
 
     load_by_state_dict = True  # --eval-model loads θ and log σ as saved
 
-    def __init__(self, layer: MPCLayer, task: str, transform: str, bounds: tuple[str, ...], env):
+    def __init__(self, layer: MPCLayer, task: str, transform: str, bounds: tuple[str, ...], env,
+                 entropy: str = "noise"):
         super().__init__(layer.mpc, envs.rl_defaults(task).positive, transform, bounds)
-        self.layer, self.task, self.last_success = layer, task, None
+        self.layer, self.task, self.last_success, self.entropy = layer, task, None, entropy
         self.box = ActionBox(env)
         self.log_std_raw = nn.Parameter(torch.zeros(int(np.prod(env.action_space.shape))))
 
@@ -293,8 +309,11 @@ class MPCActor(MPCInputs, BoundedTheta):
         if u0 is None:
             u0 = self.solve(obs, self.theta(), warm_starts).to(self.log_std_raw.dtype)
         scale, bias = self.box.action_scale.to(u0.dtype), self.box.action_bias.to(u0.dtype)
-        mean = atanh_inside((u0 - bias) / scale)
-        y, log_prob = squashed_gaussian(mean, log_std_of(self.log_std_raw).expand_as(mean), noise)
+        mean, log_std = atanh_inside((u0 - bias) / scale), log_std_of(self.log_std_raw)
+        noise = torch.randn_like(mean) if noise is None else noise
+        y, log_prob = squashed_gaussian(mean, log_std.expand_as(mean), noise)
+        if self.entropy == "noise":
+            return bias + scale * y, (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         return bias + scale * y, log_prob - torch.log(scale).sum()
 
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
@@ -390,7 +409,7 @@ def build_actor(args: Args, env):
         return Actor(env), None
     layer = MPCLayer(make_mpc(args), workers=args.workers or len(os.sched_getaffinity(0)))
     if args.actor == "mpc":
-        return MPCActor(layer, args.env, args.theta_transform, args.theta_bounds, env), None
+        return MPCActor(layer, args.env, args.theta_transform, args.theta_bounds, env, args.entropy), None
     reference_obs, _ = env.reset(seed=args.eval_seed)
     return ParamActor(layer, args.env, args.param_net_hidden, args.theta_bounds, args.param_box_scale, env,
                       reference_obs), None
@@ -464,6 +483,9 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
     networks = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target}
     optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}
+    # the θ guard of --actor mpc (mpc_td3.py's): validates θ and puts back the best validated one
+    guard = ValidationGuard(actor, None, actor_optimizer, make_env(args), args.validation_episodes,
+                            args.validation_seed) if args.validation_episodes and args.actor == "mpc" else None
 
     # the run folder: TensorBoard events, evaluations, checkpoints with the networks saved here
     run = RunFolder(SCRIPT, args, checkpoint, actor, critics={"qf1": qf1, "qf2": qf2})
@@ -483,11 +505,14 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
             "log_alpha": log_alpha.detach().clone(),
             "replay_buffer": rb.state_dict(), **envs_state(rng, train_envs, obs, autoreset, warm_starts, pending),
             **stats.state_dict(), **run.state_dict(), **episodes.state_dict(),
+            **({"guard": guard.state_dict()} if guard is not None else {}),
             "actor_loss": actor_loss.item(), "alpha_loss": alpha_loss.item(), "wall_time": time.time() - start_time,
         }
 
     if checkpoint is None:
         run.add_evaluation(0, *evaluate(actor, eval_env, args.eval_episodes, args.eval_seed))  # the untrained actor
+        if guard is not None:
+            writer.add_scalar("eval/validation_return", guard.check()[0], 0)  # θ0: the best validated θ so far
         start_time = time.time()
 
         # TRY NOT TO MODIFY: start the game
@@ -509,6 +534,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
         stats.load_state_dict(state)
         run.load_state_dict(state)
         episodes.load_state_dict(state)
+        if guard is not None:
+            guard.load_state_dict(state["guard"])
         actor_loss, alpha_loss = torch.tensor(state["actor_loss"]), torch.tensor(state["alpha_loss"])
         start_time = time.time() - state["wall_time"]
         print(f"{run.name}: resumed at step {run.start_step} of {args.total_timesteps}")
@@ -633,9 +660,10 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
                         actor_loss = masked_mean(alpha * log_pi - min_qf_pi, success)
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
-                        if theta_lr_decay:
+                        if mpc is not None:  # θ's step (mpc-param: the network's): decaying to 0, halved at each put-back
                             remaining = 1.0 - (global_step - actor_starts) / max(args.total_timesteps - actor_starts, 1)
-                            actor_optimizer.param_groups[0]["lr"] = decayed_lr * max(remaining, 0.0)
+                            actor_optimizer.param_groups[0]["lr"] = decayed_lr * (max(remaining, 0.0) if theta_lr_decay
+                                                                                  else 1.0) * (guard.step_scale if guard else 1.0)
                         actor_optimizer.step()
                         actor.project()  # θ back into its bounds
                         if mpc is not None:
@@ -679,6 +707,10 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
 
         if evaluate_now and not stats.interrupted:  # (an interrupted MPC fails every solve)
             t0 = time.perf_counter()
+            if guard is not None and global_step > actor_starts:
+                validation_return, put_back = guard.check()
+                writer.add_scalar("eval/validation_return", validation_return, global_step)
+                writer.add_scalar("eval/theta_put_back", float(put_back), global_step)
             eval_return, eval_violation = evaluate(actor, eval_env, args.eval_episodes, args.eval_seed)
             timers["evaluation"] += time.perf_counter() - t0
             run.add_evaluation(global_step, eval_return, eval_violation, training_state)  # checkpoint, CSV, best model

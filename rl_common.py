@@ -197,8 +197,8 @@ def masked_mean(values, mask):
 
 
 def with_task_defaults(args):
-    """args (of mpc_td3.py or mpc_ddpg.py) with each option left at None set to the task's default
-    (envs.rl_defaults)."""
+    """args (of mpc_td3.py, mpc_ddpg.py or mpc_sac.py) with each option left at None set to the task's
+    default (envs.rl_defaults)."""
     task = envs.rl_defaults(args.env)
     defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
                 "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
@@ -292,7 +292,8 @@ class ValidationGuard:
     (`step_scale`, which the training loop multiplies into the θ learning rate). The first check,
     before the actor moves, validates θ0: the run never ends on a θ that validates worse than the
     MPC it was given. Why: the critic's policy gradient turns against the return once the MPC has
-    improved, also with a critic refitted at fixed θ (docs/defaults.md#validation-episodes)."""
+    improved, also with a critic refitted at fixed θ (docs/defaults.md#validation-episodes).
+    target_actor: the actor whose θ' follows θ (TD3, DDPG), None without one (SAC)."""
 
     def __init__(self, actor, target_actor, optimizer, env, episodes: int, seed: int):
         self.actor, self.target_actor, self.optimizer = actor, target_actor, optimizer
@@ -313,7 +314,8 @@ class ValidationGuard:
             return value, False
         with torch.no_grad():
             self.actor.theta_raw.copy_(self.best_theta_raw)
-            self.target_actor.theta.copy_(self.actor.theta().detach())
+            if self.target_actor is not None:
+                self.target_actor.theta.copy_(self.actor.theta().detach())
         self.optimizer.state.clear()
         self.reverts += 1
         return value, True

@@ -73,6 +73,7 @@ EPISODE_LENGTH = 100  # linear_system steps per episode (Q-learning counts episo
 UNTRAINED = "untrained MPC"
 MLP_LONG = f"MLP-TD3 {MLP_BUDGET_FACTOR}x"
 MPC_SAC_PARAM = "MPC-SAC param"  # mpc_sac.py --actor mpc-param: θ from a network of the observation
+MPC_SAC_ACTION = "MPC-SAC action entropy"  # mpc_sac.py --entropy action: SAC as written (docs/sac.md)
 Q_TUNED = "Q-learning annealed"  # the variant of the README that learns with the continuous penalty
 # the env TD3/DDPG see (a list: trial options round-trip through JSON)
 Q_LEARNING_ENV = {"env_kwargs": ["violation_cost=penalty", "cost_at_successor=False"]}
@@ -82,6 +83,7 @@ METHODS: dict[str, tuple[str, dict]] = {
     "MPC-DDPG": ("mpc_ddpg", {}),
     "MPC-SAC": ("mpc_sac", {}),
     MPC_SAC_PARAM: ("mpc_sac", {"actor": "mpc-param"}),
+    MPC_SAC_ACTION: ("mpc_sac", {"entropy": "action"}),
     "MLP-TD3": ("mpc_td3", {"actor": "mlp"}),
     MLP_LONG: ("mpc_td3", {"actor": "mlp"}),
     "Q-learning": ("mpc_q_learning", {**Q_LEARNING_ENV, "progress_bar": False}),
@@ -100,9 +102,10 @@ COST_PER_STEP = {("chain_mass", "mpc"): 0.075, ("chain_mass", "mlp"): 0.006, ("l
                  ("cstr", "mpc"): 0.3, ("cstr", "mlp"): 0.006}
 COST_FLOOR = 0.5  # the log-scale cost band's lower edge is at least this fraction of the mean cost
 COLUMNS = ("task", "method", "seed", "step", "eval_return", "violation", "wall_time")
-METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "MPC-SAC", MPC_SAC_PARAM, "Q-learning", Q_TUNED, "MLP-TD3", MLP_LONG)
-COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "MPC-SAC": "C6", MPC_SAC_PARAM: "C7", "Q-learning": "C2", Q_TUNED: "C5",
-          "MLP-TD3": "C3", MLP_LONG: "C4", UNTRAINED: "k"}
+METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "MPC-SAC", MPC_SAC_PARAM, MPC_SAC_ACTION, "Q-learning", Q_TUNED,
+                "MLP-TD3", MLP_LONG)
+COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "MPC-SAC": "C6", MPC_SAC_PARAM: "C7", MPC_SAC_ACTION: "C8", "Q-learning": "C2",
+          Q_TUNED: "C5", "MLP-TD3": "C3", MLP_LONG: "C4", UNTRAINED: "k"}
 
 
 @dataclasses.dataclass

@@ -32,7 +32,7 @@ from benchmarks import learning_curves
 from mpc_core import MPCLayer
 
 TINY = dict(total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1,
-            eval_frequency=80, policy_frequency=2)
+            eval_frequency=80, policy_frequency=2, validation_episodes=0)
 MPC_KEYS = ("mpc/solve_time", "mpc/iterations", "mpc/failures", "mpc/degenerate_gradients", "mpc/sensitivity_time")
 SAC_KEYS = ("charts/episodic_return", "charts/SPS", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
             "losses/actor_loss", "losses/alpha", "losses/alpha_loss", "eval/episodic_return")
@@ -115,10 +115,11 @@ def test_mlp_actor_log_prob_is_the_density_of_its_actions(mean, log_std):
 
 def test_mpc_actor_samples_around_the_mpc_action_with_its_density():
     """--actor mpc on the action box [−2, 4] (the MPC's own bounds are inside it): the samples'
-    median is the MPC's u0 (the mean of z maps to u0), their histogram is exp(log π)."""
+    median is the MPC's u0 (the mean of z maps to u0), their histogram is exp(log π) with
+    --entropy action (the log-density of the squashed action)."""
     torch.manual_seed(0)
     args, layer = linear_system_layer()
-    actor = mpc_sac.MPCActor(layer, args.env, "exp", (), stub_env([-2.0], [4.0]))
+    actor = mpc_sac.MPCActor(layer, args.env, "exp", (), stub_env([-2.0], [4.0]), "action")
     with torch.no_grad():
         actor.log_std_raw.fill_(math.atanh((-0.7 - mpc_sac.LOG_STD_MIN) / 3.5 - 1))  # log σ = −0.7
         obs = torch.tensor([[0.5, 0.3]])
@@ -149,6 +150,48 @@ def test_squashed_gaussian_is_finite_far_out():
     expected = torch.distributions.Normal(mean, log_std.exp()).log_prob(z) - torch.log(1 - torch.tanh(z) ** 2)
     torch.testing.assert_close(mpc_sac.squashed_gaussian(mean, log_std, noise)[1], expected.sum(-1))
 
+
+
+@pytest.mark.parametrize("x0,where", [(-0.03, "near the bound"), (0.5, "inside")])
+def test_mpc_actor_entropy_of_the_noise_and_of_the_action(x0, where):
+    """--actor mpc on linear_system (action box [−1, 1]) at a state whose u0 is 0.96 (near the
+    bound) or inside, one fixed noise: the sampled action and its θ gradient are the same for both
+    --entropy choices. "noise": log π is the Gaussian's log N(ε) − log σ, with no θ gradient.
+    "action": log π of the squashed action, whose θ gradient matches central differences (u0
+    re-solved) and, near the bound, is many times the action's own θ gradient."""
+    args, layer = linear_system_layer()
+    env = mpc_sac.make_env(args)
+    actors = {entropy: mpc_sac.MPCActor(layer, args.env, "exp", (), env, entropy).double()  # (float64: the FD below)
+              for entropy in ("noise", "action")}
+    obs, noise = torch.tensor([[x0, 0.0]]), torch.tensor([[0.3]], dtype=torch.float64)
+    got = {}
+    for entropy, actor in actors.items():
+        a, log_pi = actor.get_action(obs, noise=noise)
+        got[entropy] = (a.detach(), log_pi.detach(), *torch.autograd.grad(a.sum(), actor.theta_raw, retain_graph=True),
+                        *torch.autograd.grad(log_pi.sum(), [actor.theta_raw, actor.log_std_raw], allow_unused=True,
+                                             materialize_grads=True))
+    u0 = actors["action"](obs).item()
+    assert (0.9 < abs(u0) < 0.99) == (where == "near the bound")
+    (a_n, lp_n, da_n, dlp_n, dsigma_n), (a_a, lp_a, da_a, dlp_a, _) = got["noise"], got["action"]
+    torch.testing.assert_close(a_n, a_a, rtol=0, atol=0)
+    torch.testing.assert_close(da_n, da_a, rtol=0, atol=0)  # the critic's path to θ
+    log_std = mpc_sac.log_std_of(actors["noise"].log_std_raw.detach())
+    torch.testing.assert_close(lp_n, (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1))
+    assert torch.all(dlp_n == 0) and torch.all(dsigma_n != 0)
+    actor, h = actors["action"], 1e-5
+    fd = torch.zeros_like(actor.theta_raw)
+    with torch.no_grad():
+        for i in range(fd.numel()):
+            values = []
+            for sign in (1, -1):
+                actor.theta_raw[i] += sign * h
+                values.append(actor.get_action(obs, noise=noise)[1].item())
+                actor.theta_raw[i] -= sign * h
+            fd[i] = (values[0] - values[1]) / (2 * h)
+    assert torch.count_nonzero(fd) > 0
+    torch.testing.assert_close(dlp_a, fd, rtol=2e-3, atol=2e-3 * fd.abs().max().item())
+    if where == "near the bound":  # the entropy's pull, through d atanh(y)/dy = 1/(1 − y²) ≈ 13 at y = 0.96,
+        assert dlp_a.abs().max() > 10 * da_a.abs().max()  # outweighs the action's own θ gradient
 
 # --- mpc-param -------------------------------------------------------------------------------------
 
@@ -281,7 +324,7 @@ RESUME_STOPS = {"mpc": 130, "mpc-param": 130, "mlp": 70}
 @pytest.mark.parametrize("actor", list(RESUME_STOPS))
 def test_resume_equals_the_uninterrupted_run(actor, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    options = dict(env="linear_system", seed=4, actor=actor, **TINY)
+    options = dict(env="linear_system", seed=4, actor=actor, **{**TINY, "validation_episodes": 2})  # (mpc: the θ guard)
     full = mpc_sac.main(mpc_sac.Args(**options))
     stopped = mpc_sac.main(mpc_sac.Args(**options), stop_after=RESUME_STOPS[actor])
     assert stopped.interrupted and stopped.steps == RESUME_STOPS[actor]
@@ -289,9 +332,15 @@ def test_resume_equals_the_uninterrupted_run(actor, tmp_path, monkeypatch):
     resumed = mpc_sac.main(mpc_sac.Args(resume=f"runs/{stopped.run_name}", seed=9))  # other options are ignored
     assert not resumed.interrupted and resumed.run_name == stopped.run_name
     np.testing.assert_allclose(list(resumed.theta.values()), list(full.theta.values()), rtol=1e-9, atol=0)
-    assert resumed.theta != resumed.theta_initial or not resumed.theta
     assert resumed.evaluations == full.evaluations and resumed.episode_returns == full.episode_returns
     final = [torch.load(r.outputs["checkpoint (θ, networks)"], weights_only=True) for r in (resumed, full)]
+    guard = [f["resume"].get("guard") for f in final]
+    if actor == "mpc":  # the guard's state is resumed; in this tiny run it puts θ back to θ0 at step 160
+        assert guard[0]["best_return"] == guard[1]["best_return"] and guard[0]["reverts"] == guard[1]["reverts"] == 1
+        torch.testing.assert_close(guard[0]["best_theta_raw"], guard[1]["best_theta_raw"], rtol=0, atol=0)
+    else:
+        assert guard == [None, None]
+        assert resumed.theta != resumed.theta_initial or not resumed.theta
     for name in ("actor", "qf1", "qf2"):
         for key, value in final[1][name].items():
             torch.testing.assert_close(final[0][name][key], value, rtol=0, atol=0)

@@ -19,6 +19,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import envs
 import mpc_ddpg
+import mpc_sac
 import mpc_td3
 import rl_common
 from mpc_core import MPCLayer
@@ -310,7 +311,7 @@ def validation_return(script, args, theta: dict) -> float:
     return rl_common.evaluate(actor, env, VALIDATION["validation_episodes"], VALIDATION["validation_seed"])[0]
 
 
-@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
+@pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg, mpc_sac], ids=["td3", "ddpg", "sac"])
 def test_validation_guard_never_ends_worse_than_theta0(script, tmp_path, monkeypatch):
     """--validation-episodes: a θ step (1e-2 on linear_system's signed θ) that ruins the MPC within
     200 steps. Without the guard the final θ validates worse than θ0; with it, θ is put back at
