@@ -98,13 +98,14 @@ class Args:
     actor: Literal["mpc", "mpc-param", "mlp"] = "mpc"
     """the actor: a squashed Gaussian around the MPC's action (θ learned), the MPC at θ drawn from a network's
     distribution, or CleanRL's MLP (baseline)"""
-    entropy: Literal["noise", "action"] = "noise"
-    """(--actor mpc) whose entropy SAC regularizes: of the exploration noise z ~ N(atanh(u0'), σ²) before the squash
-    (Σ log σ + const) or, SAC as written, of the squashed action (with log(1 − tanh²z)). Measured on hvac (docs/sac.md):
-    with "action", where u0 sits on an action bound (55 % of the states) the target entropy cannot be reached, so α
-    and σ grow without end (α 0.2 → 1.06, log σ −1.5 → 0.06 over 1500 updates; critic loss ×30) and the entropy's pull
-    on θ, through d atanh(y)/dy = 1/(1 − y²), does not follow the return (benchmarks/sac_gradient_split.py: cosine
-    0.29 with finite differences of the return, the critic's part 0.96)"""
+    entropy: Literal["noise", "squashed"] = "noise"
+    """(MPC actors) whose entropy SAC regularizes: the Gaussian noise's before the squash (z ~ N(mean, σ²): Σ log σ + const,
+    whatever the mean) or, SAC as written, the squashed variable's (the action; mpc-param: θ in its box), whose
+    log(1 − tanh²z) pulls the mean to the box's centre. Measured on hvac (docs/sac.md): with "squashed", where u0 sits on
+    an action bound (55 % of the states) the target entropy cannot be reached, so α and σ grow without end (α 0.2 → 1.06,
+    log σ −1.5 → 0.06 in 1500 updates; critic loss ×30), and the entropy's pull on θ, through d atanh(y)/dy =
+    1/(1 − y²), does not follow the return (benchmarks/sac_gradient_split.py: cosine 0.29 with finite differences of
+    the return, the critic's part 0.96)"""
     theta_transform: Literal["exp", "square"] = "exp"
     """(--actor mpc) keeps the positive θ entries positive: θ = exp(raw) or θ = raw²"""
     theta_bounds: tuple[str, ...] | None = None
@@ -194,6 +195,12 @@ def squashed_gaussian(mean, log_std, noise=None):
     log_normal = -0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)
     log_det = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
     return torch.tanh(z), (log_normal - log_det).sum(-1)
+
+
+def noise_log_prob(noise, log_std):
+    """log N(z; mean, σ²) at z = mean + σ·noise, summed over the last dimension: the density of the
+    Gaussian before the squash (--entropy noise), which depends on σ but not on the mean."""
+    return (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
 def log_std_of(raw):
@@ -288,9 +295,8 @@ class MPCActor(MPCInputs, BoundedTheta):
     """a = bias + scale·tanh(z), z ~ N(atanh((u0 − bias)/scale), σ²): a squashed Gaussian whose
     location is the MPC's action u0 = u0*(s; θ) (the mean of z maps to u0 exactly), σ learned and
     state-independent (one per action entry). θ = transform(theta_raw) as in mpc_td3.py
-    (rl_common.BoundedTheta). Deterministic: u0. log π: of z's Gaussian (entropy "noise", the
-    exploration noise's; it does not depend on θ or on u0) or of the squashed action a (entropy
-    "action", SAC as written; see Args.entropy)."""
+    (rl_common.BoundedTheta). Deterministic: u0. log π: of z's Gaussian (--entropy noise; it does
+    not depend on θ or on u0) or of the squashed action a (--entropy squashed, SAC as written)."""
 
     load_by_state_dict = True  # --eval-model loads θ and log σ as saved
 
@@ -313,7 +319,7 @@ class MPCActor(MPCInputs, BoundedTheta):
         noise = torch.randn_like(mean) if noise is None else noise
         y, log_prob = squashed_gaussian(mean, log_std.expand_as(mean), noise)
         if self.entropy == "noise":
-            return bias + scale * y, (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+            return bias + scale * y, noise_log_prob(noise, log_std.expand_as(mean))
         return bias + scale * y, log_prob - torch.log(scale).sum()
 
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
@@ -341,9 +347,10 @@ class ParamActor(MPCInputs, nn.Module):
     load_by_state_dict = True  # --eval-model loads the network as saved
 
     def __init__(self, layer: MPCLayer, task: str, hidden: tuple[int, ...], bounds: tuple[str, ...], box_scale: float, env,
-                 reference_obs):
+                 reference_obs, entropy: str = "noise"):
         super().__init__()
         self.layer, self.task, self.last_success, self.names = layer, task, None, layer.mpc.theta_names
+        self.entropy = entropy
         lo, hi = theta_box(layer.mpc, envs.rl_defaults(task).positive, bounds, box_scale)
         self.register_buffer("theta_lo", torch.as_tensor(lo, dtype=torch.float64))
         self.register_buffer("theta_hi", torch.as_tensor(hi, dtype=torch.float64))
@@ -384,7 +391,11 @@ class ParamActor(MPCInputs, nn.Module):
     def get_action(self, obs, warm_starts=None, noise=None):
         """(a, log π(θ|s)): θ sampled (reparameterized), a = u0*(s; θ)."""
         mean = self.mean(obs)
-        y, log_prob = squashed_gaussian(mean, log_std_of(self.log_std_raw).expand_as(mean), noise)
+        log_std = log_std_of(self.log_std_raw).expand_as(mean)
+        noise = torch.randn_like(mean) if noise is None else noise
+        y, log_prob = squashed_gaussian(mean, log_std, noise)
+        if self.entropy == "noise":
+            log_prob = noise_log_prob(noise, log_std)
         return self.solve(obs, self.to_theta(y), warm_starts).to(mean.dtype), log_prob
 
     def theta_by_name(self) -> dict[str, float]:
@@ -412,7 +423,7 @@ def build_actor(args: Args, env):
         return MPCActor(layer, args.env, args.theta_transform, args.theta_bounds, env, args.entropy), None
     reference_obs, _ = env.reset(seed=args.eval_seed)
     return ParamActor(layer, args.env, args.param_net_hidden, args.theta_bounds, args.param_box_scale, env,
-                      reference_obs), None
+                      reference_obs, args.entropy), None
 
 
 def validate(args: Args):

@@ -73,7 +73,8 @@ EPISODE_LENGTH = 100  # linear_system steps per episode (Q-learning counts episo
 UNTRAINED = "untrained MPC"
 MLP_LONG = f"MLP-TD3 {MLP_BUDGET_FACTOR}x"
 MPC_SAC_PARAM = "MPC-SAC param"  # mpc_sac.py --actor mpc-param: θ from a network of the observation
-MPC_SAC_ACTION = "MPC-SAC action entropy"  # mpc_sac.py --entropy action: SAC as written (docs/sac.md)
+MPC_SAC_SQUASHED = "MPC-SAC squashed entropy"  # mpc_sac.py --entropy squashed: SAC as written (docs/sac.md)
+MPC_SAC_PARAM_SQUASHED = "MPC-SAC param squashed entropy"
 Q_TUNED = "Q-learning annealed"  # the variant of the README that learns with the continuous penalty
 # the env TD3/DDPG see (a list: trial options round-trip through JSON)
 Q_LEARNING_ENV = {"env_kwargs": ["violation_cost=penalty", "cost_at_successor=False"]}
@@ -83,13 +84,15 @@ METHODS: dict[str, tuple[str, dict]] = {
     "MPC-DDPG": ("mpc_ddpg", {}),
     "MPC-SAC": ("mpc_sac", {}),
     MPC_SAC_PARAM: ("mpc_sac", {"actor": "mpc-param"}),
-    MPC_SAC_ACTION: ("mpc_sac", {"entropy": "action"}),
+    MPC_SAC_SQUASHED: ("mpc_sac", {"entropy": "squashed"}),
+    MPC_SAC_PARAM_SQUASHED: ("mpc_sac", {"actor": "mpc-param", "entropy": "squashed"}),
     "MLP-TD3": ("mpc_td3", {"actor": "mlp"}),
     MLP_LONG: ("mpc_td3", {"actor": "mlp"}),
     "Q-learning": ("mpc_q_learning", {**Q_LEARNING_ENV, "progress_bar": False}),
     Q_TUNED: ("mpc_q_learning", {**Q_LEARNING_ENV, "progress_bar": False, "learning_rate": 2e-2, "anneal_lr": True,
                                  "max_grad_norm": 1.0, "exploration_noise": 0.3}),
 }
+SAC_AS_WRITTEN = (MPC_SAC_SQUASHED, MPC_SAC_PARAM_SQUASHED)  # run on request (--methods), not by default
 ONLY_ON = {"Q-learning": ("linear_system",), Q_TUNED: ("linear_system",)}  # methods that apply to some tasks only
 # cheap runs' options for the smoke test (`--smoke`): short horizon, tiny batches, 1 eval episode
 SMOKE_TD3 = dict(learning_starts=50, actor_starts=100, batch_size=4, horizon=5, eval_episodes=1, eval_frequency=100)
@@ -102,18 +105,18 @@ COST_PER_STEP = {("chain_mass", "mpc"): 0.075, ("chain_mass", "mlp"): 0.006, ("l
                  ("cstr", "mpc"): 0.3, ("cstr", "mlp"): 0.006}
 COST_FLOOR = 0.5  # the log-scale cost band's lower edge is at least this fraction of the mean cost
 COLUMNS = ("task", "method", "seed", "step", "eval_return", "violation", "wall_time")
-METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "MPC-SAC", MPC_SAC_PARAM, MPC_SAC_ACTION, "Q-learning", Q_TUNED,
-                "MLP-TD3", MLP_LONG)
-COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "MPC-SAC": "C6", MPC_SAC_PARAM: "C7", MPC_SAC_ACTION: "C8", "Q-learning": "C2",
-          Q_TUNED: "C5", "MLP-TD3": "C3", MLP_LONG: "C4", UNTRAINED: "k"}
+METHOD_ORDER = (UNTRAINED, "MPC-TD3", "MPC-DDPG", "MPC-SAC", MPC_SAC_PARAM, MPC_SAC_SQUASHED, MPC_SAC_PARAM_SQUASHED,
+                "Q-learning", Q_TUNED, "MLP-TD3", MLP_LONG)
+COLORS = {"MPC-TD3": "C0", "MPC-DDPG": "C1", "MPC-SAC": "C6", MPC_SAC_PARAM: "C7", MPC_SAC_SQUASHED: "C8",
+          MPC_SAC_PARAM_SQUASHED: "C9", "Q-learning": "C2", Q_TUNED: "C5", "MLP-TD3": "C3", MLP_LONG: "C4", UNTRAINED: "k"}
 
 
 @dataclasses.dataclass
 class Args:
     tasks: tuple[str, ...] = TASKS
     """tasks of the grid"""
-    methods: tuple[str, ...] = tuple(METHODS)
-    """methods of the grid (METHODS); the untrained MPC comes with MPC-TD3"""
+    methods: tuple[str, ...] = tuple(m for m in METHODS if m not in SAC_AS_WRITTEN)
+    """methods of the grid (METHODS; the SAC-as-written variants only when named); the untrained MPC comes with MPC-TD3"""
     seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
     """seeds per curve"""
     budgets: dict[str, int] = dataclasses.field(default_factory=lambda: dict(BUDGETS))

@@ -63,8 +63,8 @@ class Args:
     """seed of the training run"""
     step: int | None = None
     """env step of the checkpoint (None: the script's actor_starts)"""
-    entropy: Literal["noise", "action"] = "action"
-    """mpc_sac.py's --entropy of the run until --step (matters only after actor_starts; "action": SAC as written)"""
+    entropy: Literal["noise", "squashed"] = "squashed"
+    """mpc_sac.py's --entropy of the run until --step (matters only after actor_starts; "squashed": SAC as written)"""
     out: str = "benchmarks/results/sac_gradient_split.csv"
     """the CSV (rows of other tasks and seeds in it are kept)"""
 
@@ -89,7 +89,7 @@ def split(task: str, run_dir: str, step: int, run_entropy: str) -> dict:
     env = mpc_sac.make_env(run_args)
     actor, _ = mpc_sac.build_actor(run_args, env)
     actor.load_state_dict(checkpoint["actor"])
-    actor.entropy = "action"  # SAC as written: log π of the squashed action, through the mean on θ
+    actor.entropy = "squashed"  # SAC as written: log π of the squashed action, through the mean on θ
     qf1, qf2 = mpc_sac.SoftQNetwork(env), mpc_sac.SoftQNetwork(env)
     qf1.load_state_dict(checkpoint["qf1"])
     qf2.load_state_dict(checkpoint["qf2"])

@@ -76,7 +76,7 @@ def test_a_solve_slower_than_the_limit_ends_within_twice_the_limit(solver):
         obs, _ = envs.make_env("cartpole").reset(seed=3)
         mpc.solve(obs, theta=mpc.theta * 1.01)  # builds the solvers (and the guard process)
         elapsed = []
-        for _ in range(2):  # the faster of two (a loaded machine can stretch one iteration past the limit)
+        for _ in range(3):  # the fastest of three (a loaded machine can stretch one iteration past the limit)
             t0 = time.perf_counter()
             sol = mpc.solve(obs)
             elapsed.append(time.perf_counter() - t0)

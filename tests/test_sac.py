@@ -116,10 +116,10 @@ def test_mlp_actor_log_prob_is_the_density_of_its_actions(mean, log_std):
 def test_mpc_actor_samples_around_the_mpc_action_with_its_density():
     """--actor mpc on the action box [−2, 4] (the MPC's own bounds are inside it): the samples'
     median is the MPC's u0 (the mean of z maps to u0), their histogram is exp(log π) with
-    --entropy action (the log-density of the squashed action)."""
+    --entropy squashed (the log-density of the squashed action)."""
     torch.manual_seed(0)
     args, layer = linear_system_layer()
-    actor = mpc_sac.MPCActor(layer, args.env, "exp", (), stub_env([-2.0], [4.0]), "action")
+    actor = mpc_sac.MPCActor(layer, args.env, "exp", (), stub_env([-2.0], [4.0]), "squashed")
     with torch.no_grad():
         actor.log_std_raw.fill_(math.atanh((-0.7 - mpc_sac.LOG_STD_MIN) / 3.5 - 1))  # log σ = −0.7
         obs = torch.tensor([[0.5, 0.3]])
@@ -157,12 +157,12 @@ def test_mpc_actor_entropy_of_the_noise_and_of_the_action(x0, where):
     """--actor mpc on linear_system (action box [−1, 1]) at a state whose u0 is 0.96 (near the
     bound) or inside, one fixed noise: the sampled action and its θ gradient are the same for both
     --entropy choices. "noise": log π is the Gaussian's log N(ε) − log σ, with no θ gradient.
-    "action": log π of the squashed action, whose θ gradient matches central differences (u0
+    "squashed": log π of the squashed action, whose θ gradient matches central differences (u0
     re-solved) and, near the bound, is many times the action's own θ gradient."""
     args, layer = linear_system_layer()
     env = mpc_sac.make_env(args)
     actors = {entropy: mpc_sac.MPCActor(layer, args.env, "exp", (), env, entropy).double()  # (float64: the FD below)
-              for entropy in ("noise", "action")}
+              for entropy in ("noise", "squashed")}
     obs, noise = torch.tensor([[x0, 0.0]]), torch.tensor([[0.3]], dtype=torch.float64)
     got = {}
     for entropy, actor in actors.items():
@@ -170,15 +170,15 @@ def test_mpc_actor_entropy_of_the_noise_and_of_the_action(x0, where):
         got[entropy] = (a.detach(), log_pi.detach(), *torch.autograd.grad(a.sum(), actor.theta_raw, retain_graph=True),
                         *torch.autograd.grad(log_pi.sum(), [actor.theta_raw, actor.log_std_raw], allow_unused=True,
                                              materialize_grads=True))
-    u0 = actors["action"](obs).item()
+    u0 = actors["squashed"](obs).item()
     assert (0.9 < abs(u0) < 0.99) == (where == "near the bound")
-    (a_n, lp_n, da_n, dlp_n, dsigma_n), (a_a, lp_a, da_a, dlp_a, _) = got["noise"], got["action"]
+    (a_n, lp_n, da_n, dlp_n, dsigma_n), (a_a, lp_a, da_a, dlp_a, _) = got["noise"], got["squashed"]
     torch.testing.assert_close(a_n, a_a, rtol=0, atol=0)
     torch.testing.assert_close(da_n, da_a, rtol=0, atol=0)  # the critic's path to θ
     log_std = mpc_sac.log_std_of(actors["noise"].log_std_raw.detach())
     torch.testing.assert_close(lp_n, (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1))
     assert torch.all(dlp_n == 0) and torch.all(dsigma_n != 0)
-    actor, h = actors["action"], 1e-5
+    actor, h = actors["squashed"], 1e-5
     fd = torch.zeros_like(actor.theta_raw)
     with torch.no_grad():
         for i in range(fd.numel()):
@@ -195,12 +195,12 @@ def test_mpc_actor_entropy_of_the_noise_and_of_the_action(x0, where):
 
 # --- mpc-param -------------------------------------------------------------------------------------
 
-def param_actor(hidden=(8,), bounds=(), scale=2.0, task="linear_system", **options):
+def param_actor(hidden=(8,), bounds=(), scale=2.0, task="linear_system", entropy="noise", **options):
     args = mpc_sac.with_task_defaults(mpc_sac.Args(env=task, horizon=5, **options))
     env = mpc_sac.make_env(args)
     layer = MPCLayer(mpc_sac.make_mpc(args))
     reference_obs, _ = env.reset(seed=0)
-    return mpc_sac.ParamActor(layer, task, hidden, bounds, scale, env, reference_obs)
+    return mpc_sac.ParamActor(layer, task, hidden, bounds, scale, env, reference_obs, entropy)
 
 
 def test_theta_box_and_the_initial_mean():
@@ -230,13 +230,14 @@ def test_theta_box_and_the_initial_mean():
         param_actor(bounds=("nonsense=0,1",))
 
 
-@pytest.mark.parametrize("alpha", [0.0, 0.3])
-def test_param_actor_loss_gradient_reaches_the_network_through_the_mpc(alpha):
+@pytest.mark.parametrize("alpha,entropy", [(0.0, "noise"), (0.3, "noise"), (0.3, "squashed")])
+def test_param_actor_loss_gradient_reaches_the_network_through_the_mpc(alpha, entropy):
     """The actor loss α log π(θ|s) − Q(s, u0*(s; θ)), θ = squash(μ_W(s) + σ ε) at a fixed ε: the
     gradient in a weight of the first layer and in one of the last equals the central difference
-    of the loss (α = 0: the gradient is only through the MPC's ∂π/∂θ)."""
+    of the loss (α = 0, or --entropy noise, whose log π has no μ: the gradient is only through the
+    MPC's ∂π/∂θ; with "squashed" also through log(1 − tanh²z))."""
     torch.manual_seed(1)
-    actor = param_actor(mpc_tol=1e-12).double()
+    actor = param_actor(mpc_tol=1e-12, entropy=entropy).double()
     with torch.no_grad():
         for p in actor.parameters():
             if p is not actor.layer.theta:
@@ -268,6 +269,11 @@ def test_param_actor_loss_gradient_reaches_the_network_through_the_mpc(alpha):
             weight[index] += eps
         assert grad == pytest.approx((up - down) / (2 * eps), rel=1e-4, abs=1e-9)
     assert all(abs(w.grad[i].item()) > 1e-4 for w, i in checked[::2])  # (weights that matter)
+    _, log_prob = actor.get_action(obs, noise=noise)
+    if entropy == "noise":  # the Gaussian's density of z: no weight of μ in it
+        torch.testing.assert_close(log_prob, mpc_sac.noise_log_prob(noise, mpc_sac.log_std_of(actor.log_std_raw)))
+        assert not log_prob.requires_grad or all(g is None for g in torch.autograd.grad(
+            log_prob.sum(), [actor.hidden[0].weight, actor.fc_mean.weight], allow_unused=True))
 
 
 
