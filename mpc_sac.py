@@ -14,6 +14,10 @@ target entropy −dim, delayed actor updates) with three actors (`--actor`, docs
   Deterministic evaluation solves at the θ of the distribution's mean.
 - `mlp`: CleanRL's MLP SAC actor, the baseline.
 
+Two departures from SAC as written, for the MPC actors, each measured on hvac (docs/sac.md): the
+entropy regularized is the Gaussian noise's before the squash (`--entropy noise`; SAC's own is
+`--entropy squashed`), and `--actor mpc` has mpc_td3.py's θ guard (`--validation-episodes`).
+
 What this file shares with mpc_td3.py and mpc_ddpg.py (evaluation, saving and loading, --resume,
 the MPC statistics, the argument checks) is in rl_common.py and training_support.py.
 
@@ -162,9 +166,9 @@ class Args:
     eval_seed: int = 10_000
     """evaluation episodes use env seeds eval_seed, eval_seed + 1, ... (the same for every run)"""
     validation_episodes: int | None = None
-    """(--actor mpc) validation episodes at each evaluation once the actor learns; a θ that validates worse than the
-    best so far is put back to it and the θ step halves, as in mpc_td3.py (0: none; None: the task's default;
-    measured: docs/sac.md#the-grid)"""
+    """(MPC actors) validation episodes at each evaluation once the actor learns; a θ (mpc-param: a mean network) that
+    validates worse than the best so far is put back to it and its step halves, as in mpc_td3.py (0: none; None: the
+    task's default; measured: docs/sac.md)"""
     validation_seed: int = 30_000
     """validation episodes use env seeds validation_seed, validation_seed + 1, ... (not the evaluation's)"""
 
@@ -408,10 +412,13 @@ class ParamActor(MPCInputs, nn.Module):
     def project(self):
         pass
 
+    def guarded_parameters(self) -> list[nn.Parameter]:
+        """The parameters of the mean μ(s) (what the θ guard puts back)."""
+        return [p for name, p in self.named_parameters() if name != "log_std_raw" and not name.startswith("layer.")]
+
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
         """The optimizer's parameter groups, the decayed one (the mean's) first."""
-        mean_params = [p for name, p in self.named_parameters() if name != "log_std_raw" and not name.startswith("layer.")]
-        return [{"params": mean_params, "lr": policy_lr}, {"params": [self.log_std_raw], "lr": policy_lr}]
+        return [{"params": self.guarded_parameters(), "lr": policy_lr}, {"params": [self.log_std_raw], "lr": policy_lr}]
 
 
 def build_actor(args: Args, env):
@@ -494,9 +501,9 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     a_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
     networks = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target}
     optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}
-    # the θ guard of --actor mpc (mpc_td3.py's): validates θ and puts back the best validated one
+    # the θ guard (mpc_td3.py's): validates θ (mpc-param: μ(s)) and puts back the best validated one
     guard = ValidationGuard(actor, None, actor_optimizer, make_env(args), args.validation_episodes,
-                            args.validation_seed) if args.validation_episodes and args.actor == "mpc" else None
+                            args.validation_seed) if args.validation_episodes and mpc is not None else None
 
     # the run folder: TensorBoard events, evaluations, checkpoints with the networks saved here
     run = RunFolder(SCRIPT, args, checkpoint, actor, critics={"qf1": qf1, "qf2": qf2})

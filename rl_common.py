@@ -298,7 +298,9 @@ class ValidationGuard:
     def __init__(self, actor, target_actor, optimizer, env, episodes: int, seed: int):
         self.actor, self.target_actor, self.optimizer = actor, target_actor, optimizer
         self.env, self.episodes, self.seed = env, episodes, seed
-        self.best_return, self.best_theta_raw = -float("inf"), actor.theta_raw.detach().clone()
+        # what is put back: the raw θ of a global-θ actor, the mean network of mpc_sac.py's mpc-param
+        self.guarded = list(actor.guarded_parameters()) if hasattr(actor, "guarded_parameters") else [actor.theta_raw]
+        self.best_return, self.best_parameters = -float("inf"), [p.detach().clone() for p in self.guarded]
         self.reverts = 0  # θ put back so often
 
     @property
@@ -310,10 +312,11 @@ class ValidationGuard:
         """Validates the actor's θ: (its mean validation return, whether θ was put back)."""
         value, _ = evaluate(self.actor, self.env, self.episodes, self.seed)
         if value >= self.best_return:
-            self.best_return, self.best_theta_raw = value, self.actor.theta_raw.detach().clone()
+            self.best_return, self.best_parameters = value, [p.detach().clone() for p in self.guarded]
             return value, False
         with torch.no_grad():
-            self.actor.theta_raw.copy_(self.best_theta_raw)
+            for p, best in zip(self.guarded, self.best_parameters):
+                p.copy_(best)
             if self.target_actor is not None:
                 self.target_actor.theta.copy_(self.actor.theta().detach())
         self.optimizer.state.clear()
@@ -322,11 +325,11 @@ class ValidationGuard:
 
     def state_dict(self) -> dict:
         """(step_scale follows from reverts; it is written for a reader of the checkpoint)"""
-        return {"best_return": self.best_return, "best_theta_raw": self.best_theta_raw.clone(),
+        return {"best_return": self.best_return, "best_parameters": [p.clone() for p in self.best_parameters],
                 "reverts": self.reverts, "step_scale": self.step_scale}
 
     def load_state_dict(self, state: dict):
-        self.best_return, self.best_theta_raw = state["best_return"], state["best_theta_raw"].clone()
+        self.best_return, self.best_parameters = state["best_return"], [p.clone() for p in state["best_parameters"]]
         self.reverts = state["reverts"]
 
 

@@ -324,6 +324,28 @@ def test_param_actor_with_a_global_mean_and_its_target_entropy(tmp_path, monkeyp
     assert result.theta != result.theta_initial
 
 
+def test_param_actor_validation_guard_puts_the_network_back(tmp_path, monkeypatch):
+    """--actor mpc-param with a network step (--policy-lr 1e-2) that ruins the MPC on linear_system
+    within 200 steps: without the guard the final model validates worse than θ0; with it, μ(s) is
+    put back (its weights) and the final model validates at least as well as θ0 (J_val of the
+    saved models recomputed by --eval-model on the validation seeds)."""
+    monkeypatch.chdir(tmp_path)
+    options = dict(env="linear_system", seed=1, actor="mpc-param", policy_lr=1e-2,
+                   **{**TINY, "total_timesteps": 300, "eval_frequency": 100, "validation_episodes": 2})
+    runs = {n: mpc_sac.main(mpc_sac.Args(**{**options, "validation_episodes": n})) for n in (2, 0)}
+
+    def validation_return(result):
+        return mpc_sac.main(mpc_sac.Args(eval_model=result.outputs["checkpoint (θ, networks)"], eval_episodes=2,
+                                         eval_seed=30_000)).eval_return
+
+    acc = EventAccumulator(glob.glob(f"runs/{runs[2].run_name}/events.out.tfevents.*")[0])
+    acc.Reload()
+    j0 = acc.Scalars("eval/validation_return")[0].value  # θ0's, at step 0
+    assert validation_return(runs[0]) < j0 - 1.0  # the step ruins the MPC without the guard
+    assert validation_return(runs[2]) >= j0 - 1e-4  # (float32 TensorBoard value)
+    assert 1.0 in [e.value for e in acc.Scalars("eval/theta_put_back")]
+
+
 RESUME_STOPS = {"mpc": 130, "mpc-param": 130, "mlp": 70}
 
 
@@ -341,12 +363,12 @@ def test_resume_equals_the_uninterrupted_run(actor, tmp_path, monkeypatch):
     assert resumed.evaluations == full.evaluations and resumed.episode_returns == full.episode_returns
     final = [torch.load(r.outputs["checkpoint (θ, networks)"], weights_only=True) for r in (resumed, full)]
     guard = [f["resume"].get("guard") for f in final]
-    if actor == "mpc":  # the guard's state is resumed; in this tiny run it puts θ back to θ0 at step 160
-        assert guard[0]["best_return"] == guard[1]["best_return"] and guard[0]["reverts"] == guard[1]["reverts"] == 1
-        torch.testing.assert_close(guard[0]["best_theta_raw"], guard[1]["best_theta_raw"], rtol=0, atol=0)
+    if actor != "mlp":  # the guard's state is resumed (in this tiny run it may put θ back to θ0 at step 160)
+        assert guard[0]["best_return"] == guard[1]["best_return"] and guard[0]["reverts"] == guard[1]["reverts"]
+        torch.testing.assert_close(guard[0]["best_parameters"], guard[1]["best_parameters"], rtol=0, atol=0)
     else:
         assert guard == [None, None]
-        assert resumed.theta != resumed.theta_initial or not resumed.theta
+    assert resumed.theta != resumed.theta_initial or not resumed.theta or guard[1]["reverts"] > 0
     for name in ("actor", "qf1", "qf2"):
         for key, value in final[1][name].items():
             torch.testing.assert_close(final[0][name][key], value, rtol=0, atol=0)
