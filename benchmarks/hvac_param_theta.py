@@ -8,7 +8,7 @@ hour/24). Per θ entry and model: the mean over the episodes' days of θ / θ0 i
 bin. Writes benchmarks/results/hvac_param_theta.csv (model, seed, hour, name, theta, theta0) and
 .png (one panel per θ entry, one line per model; the comfort band's day hours shaded).
 
-    python benchmarks/hvac_param_theta.py --models '/tmp/runs/hvac__MPC-SAC_param__*/runs/*/checkpoint.cleanrl_model'
+    python benchmarks/hvac_param_theta.py --models 'runs/learning_curves/hvac__MPC-SAC_param__*/runs/*/checkpoint.cleanrl_model'
 """
 
 import os

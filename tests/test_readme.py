@@ -71,8 +71,17 @@ RESULT_ROW = re.compile(r"^\| (linear_system|hvac|cartpole|chain_mass|cstr)\b[^|
 NUMBER = r"[−-]\d+(?:\.\d+)?"
 
 
-def results_rows(text: str) -> dict[str, tuple[str, str, str, str]]:
-    return {m.group(1): m.groups()[1:] for m in RESULT_ROW.finditer(text)}
+def table_blocks(text: str) -> list[str]:
+    """The markdown tables of a page, each as its consecutive '|' lines."""
+    return [m.group() for m in re.finditer(r"(?:^\|.*\|\n)+", text, re.M)]
+
+
+def results_rows(text: str, header: str = "| task | untrained | MPC-TD3 final |") -> dict[str, tuple[str, str, str, str]]:
+    """The task rows of the page's table whose first line starts with header (default: the results table)."""
+    for block in table_blocks(text):
+        if block.startswith(header):
+            return {m.group(1): m.groups()[1:] for m in RESULT_ROW.finditer(block)}
+    return {}
 
 
 def num(text: str) -> float:
@@ -130,6 +139,19 @@ def test_results_table_is_the_committed_grid(page):
         else:
             assert (task, "MPC-DDPG") not in finals
     assert results_rows(README) == rows, "the README's results table and docs/results.md's differ"
+
+
+def test_sac_table_is_the_committed_grid():
+    """The README's MPC-SAC table: untrained, MPC-TD3 and MPC-SAC finals (mean ± std) from the grid's CSV."""
+    rows = results_rows(README, "| final θ, seeds 1–5 | untrained | MPC-TD3 | MPC-SAC |")
+    assert sorted(rows) == sorted(["linear_system", "hvac", "cartpole", "chain_mass", "cstr"])
+    untrained, finals = grid()
+    for task, (cell_untrained, cell_td3, cell_sac, cell_beats) in rows.items():
+        assert close(re.match(NUMBER, cell_untrained).group(), untrained[task]), (task, cell_untrained)
+        check_final(cell_td3, finals[(task, "MPC-TD3")], f"SAC table {task} MPC-TD3")
+        check_final(cell_sac, finals[(task, "MPC-SAC")], f"SAC table {task} MPC-SAC")
+        beats = sum(v > untrained[task] for v in finals[(task, "MPC-SAC")])
+        assert cell_beats == f"{beats}/{len(finals[(task, 'MPC-SAC')])}", (task, cell_beats)
 
 
 def test_results_table_check_catches_a_wrong_number():
