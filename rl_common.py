@@ -329,7 +329,9 @@ class ValidationGuard:
                 "reverts": self.reverts, "step_scale": self.step_scale}
 
     def load_state_dict(self, state: dict):
-        self.best_return, self.best_parameters = state["best_return"], [p.clone() for p in state["best_parameters"]]
+        # (checkpoints written before the guard covered mpc-param's network hold θ raw as best_theta_raw)
+        best = state["best_parameters"] if "best_parameters" in state else [state["best_theta_raw"]]
+        self.best_return, self.best_parameters = state["best_return"], [p.clone() for p in best]
         self.reverts = state["reverts"]
 
 

@@ -332,3 +332,10 @@ def test_validation_guard_never_ends_worse_than_theta0(script, tmp_path, monkeyp
     # the guard state is in the checkpoint: the θ step halved at each put-back
     saved = torch.load(guarded.outputs["checkpoint (θ, networks)"], weights_only=True)["resume"]["guard"]
     assert saved["step_scale"] == 0.5 ** sum(put_back) and saved["reverts"] == sum(put_back)
+    # a guard state of the earlier layout (θ raw as best_theta_raw) loads the same
+    actor, _ = script.build_actor(script.with_task_defaults(base), script.make_env(script.with_task_defaults(base)))
+    guard = rl_common.ValidationGuard(actor, None, None, None, 2, 30_000)
+    guard.load_state_dict({"best_return": saved["best_return"], "best_theta_raw": saved["best_parameters"][0],
+                           "reverts": saved["reverts"]})
+    assert guard.best_return == saved["best_return"] and guard.reverts == saved["reverts"]
+    torch.testing.assert_close(guard.best_parameters[0], saved["best_parameters"][0], rtol=0, atol=0)
