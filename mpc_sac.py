@@ -16,7 +16,7 @@ target entropy −dim, delayed actor updates) with three actors (`--actor`, docs
 
 Two departures from SAC as written, for the MPC actors, each measured on hvac (docs/sac.md): the
 entropy regularized is the Gaussian noise's before the squash (`--entropy noise`; SAC's own is
-`--entropy squashed`), and `--actor mpc` has mpc_td3.py's θ guard (`--validation-episodes`).
+`--entropy squashed`), and mpc_td3.py's θ guard (`--validation-episodes`; mpc-param: on its mean network).
 
 What this file shares with mpc_td3.py and mpc_ddpg.py (evaluation, saving and loading, --resume,
 the MPC statistics, the argument checks) is in rl_common.py and training_support.py.
@@ -187,24 +187,27 @@ def make_mpc(args: Args):
                          time_limit=args.mpc_time_limit, **mpc_kwargs)
 
 
-def squashed_gaussian(mean, log_std, noise=None):
-    """y = tanh(z), z = mean + σ·noise (noise ~ N(0, 1) drawn if None): (y, log p(y)) with the
-    log-density summed over the last dimension, in y's units (y ∈ (−1, 1)); y = bias + scale·y'
-    has the density p(y) / Π scale. log(1 − tanh²z) = 2(log 2 − z − softplus(−2z)) (exact,
-    finite for every z; CleanRL's log(1 − y² + 1e-6) instead)."""
-    std = log_std.exp()
-    if noise is None:
-        noise = torch.randn_like(mean)
-    z = mean + std * noise
-    log_normal = -0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)
-    log_det = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
-    return torch.tanh(z), (log_normal - log_det).sum(-1)
-
-
 def noise_log_prob(noise, log_std):
     """log N(z; mean, σ²) at z = mean + σ·noise, summed over the last dimension: the density of the
     Gaussian before the squash (--entropy noise), which depends on σ but not on the mean."""
     return (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def squashed_gaussian(mean, log_std, noise=None, entropy: str = "squashed"):
+    """y = tanh(z), z = mean + σ·noise (noise ~ N(0, 1) drawn if None): (y, log p(y)) with the
+    log-density summed over the last dimension, in y's units (y ∈ (−1, 1)); y = bias + scale·y'
+    has the density p(y) / Π scale. log(1 − tanh²z) = 2(log 2 − z − softplus(−2z)) (exact,
+    finite for every z; CleanRL's log(1 − y² + 1e-6) instead). entropy "noise": log p is instead the
+    density of z (noise_log_prob), which does not depend on the mean."""
+    std = log_std.exp()
+    if noise is None:
+        noise = torch.randn_like(mean)
+    z = mean + std * noise
+    log_prob = noise_log_prob(noise, log_std)
+    if entropy == "noise":
+        return torch.tanh(z), log_prob
+    log_det = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
+    return torch.tanh(z), log_prob - log_det.sum(-1)
 
 
 def log_std_of(raw):
@@ -319,12 +322,9 @@ class MPCActor(MPCInputs, BoundedTheta):
         if u0 is None:
             u0 = self.solve(obs, self.theta(), warm_starts).to(self.log_std_raw.dtype)
         scale, bias = self.box.action_scale.to(u0.dtype), self.box.action_bias.to(u0.dtype)
-        mean, log_std = atanh_inside((u0 - bias) / scale), log_std_of(self.log_std_raw)
-        noise = torch.randn_like(mean) if noise is None else noise
-        y, log_prob = squashed_gaussian(mean, log_std.expand_as(mean), noise)
-        if self.entropy == "noise":
-            return bias + scale * y, noise_log_prob(noise, log_std.expand_as(mean))
-        return bias + scale * y, log_prob - torch.log(scale).sum()
+        mean = atanh_inside((u0 - bias) / scale)
+        y, log_prob = squashed_gaussian(mean, log_std_of(self.log_std_raw).expand_as(mean), noise, self.entropy)
+        return bias + scale * y, log_prob - (torch.log(scale).sum() if self.entropy == "squashed" else 0.0)
 
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
         """The optimizer's parameter groups, the decayed one (θ) first."""
@@ -395,11 +395,7 @@ class ParamActor(MPCInputs, nn.Module):
     def get_action(self, obs, warm_starts=None, noise=None):
         """(a, log π(θ|s)): θ sampled (reparameterized), a = u0*(s; θ)."""
         mean = self.mean(obs)
-        log_std = log_std_of(self.log_std_raw).expand_as(mean)
-        noise = torch.randn_like(mean) if noise is None else noise
-        y, log_prob = squashed_gaussian(mean, log_std, noise)
-        if self.entropy == "noise":
-            log_prob = noise_log_prob(noise, log_std)
+        y, log_prob = squashed_gaussian(mean, log_std_of(self.log_std_raw).expand_as(mean), noise, self.entropy)
         return self.solve(obs, self.to_theta(y), warm_starts).to(mean.dtype), log_prob
 
     def theta_by_name(self) -> dict[str, float]:

@@ -158,6 +158,10 @@ class BoundedTheta(nn.Module):
     def theta_by_name(self) -> dict[str, float]:
         return dict(zip(self.names, self.theta().detach().numpy().tolist()))
 
+    def guarded_parameters(self) -> list[nn.Parameter]:
+        """What the θ guard (ValidationGuard) puts back: the raw θ."""
+        return [self.theta_raw]
+
     def set_theta_by_name(self, theta: dict[str, float]) -> None:
         """θ from a dict entry name -> value (as theta_by_name gives it)."""
         with torch.no_grad():
@@ -298,8 +302,7 @@ class ValidationGuard:
     def __init__(self, actor, target_actor, optimizer, env, episodes: int, seed: int):
         self.actor, self.target_actor, self.optimizer = actor, target_actor, optimizer
         self.env, self.episodes, self.seed = env, episodes, seed
-        # what is put back: the raw θ of a global-θ actor, the mean network of mpc_sac.py's mpc-param
-        self.guarded = list(actor.guarded_parameters()) if hasattr(actor, "guarded_parameters") else [actor.theta_raw]
+        self.guarded = actor.guarded_parameters()  # raw θ (BoundedTheta); mpc_sac.py's mpc-param: the mean network
         self.best_return, self.best_parameters = -float("inf"), [p.detach().clone() for p in self.guarded]
         self.reverts = 0  # θ put back so often
 
