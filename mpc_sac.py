@@ -59,6 +59,8 @@ LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the input standardization (critics, parameter network)
 LOG_STD_MAX, LOG_STD_MIN = 2, -5  # CleanRL's range of the Gaussian's log σ (pre-tanh units)
 MEAN_EDGE = 1e-3  # an MPC action (or θ0) on its box's bound is a mean this far inside it (atanh(±1) is infinite)
+# the entropy of a run checkpointed before --entropy existed: SAC as written (--resume continues it so)
+ENTROPY_BEFORE_THE_OPTION = "squashed"
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 TaskName = Literal[tuple(envs.TASKS)]  # any registered task (envs/__init__.py)
 
@@ -448,7 +450,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     checkpoint = None
     if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's step
         checkpoint = load_checkpoint(args.resume.rstrip("/"), SCRIPT, Args)
-        args = saved_args(checkpoint, Args, resume=args.resume.rstrip("/"))
+        old_layout = {} if "entropy" in checkpoint["args"] else {"entropy": ENTROPY_BEFORE_THE_OPTION}
+        args = saved_args(checkpoint, Args, resume=args.resume.rstrip("/"), **old_layout)
     args = with_task_defaults(args)
 
     # TRY NOT TO MODIFY: seeding

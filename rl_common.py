@@ -208,7 +208,10 @@ def with_task_defaults(args):
                 "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
                 "theta_lr_decay": task.theta_lr_decay, "buffer_size": task.buffer_size,
                 "validation_episodes": task.validation_episodes}
-    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key, False) is None})
+    missing = [key for key in defaults if not hasattr(args, key)]
+    if missing:  # a script's Args must offer every task default (a misspelt field would be skipped silently)
+        raise TypeError(f"{type(args).__name__} has no option for the task defaults {missing}")
+    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
 
 
 def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):

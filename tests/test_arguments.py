@@ -2,6 +2,7 @@
 anything (run folder, solvers, writer) is created; choices are checked by tyro; a too short budget
 warns; --help names no task, and the defaults come from the task (envs.rl_defaults)."""
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import mpc_ddpg
 import mpc_q_learning
 import mpc_sac
 import mpc_td3
+import rl_common
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -153,3 +155,24 @@ def test_td3_ddpg_defaults_are_the_tasks(task):
                                 defaults.solver, defaults.theta_bounds, defaults.gamma)
         given = script.with_task_defaults(script.Args(env=task, horizon=3, learn=("x",), theta_lr=0.5))
         assert (given.horizon, given.learn, given.theta_lr) == (3, ("x",), 0.5)  # given options are kept
+
+
+def test_task_defaults_need_every_option():
+    """A script's Args without a field for a task default is an error naming it, not a skipped default."""
+    @dataclasses.dataclass
+    class NoValidation:
+        env: str = "hvac"
+        horizon: int | None = None
+        learn: tuple | None = None
+        solver: str | None = None
+        theta_bounds: tuple | None = None
+        total_timesteps: int | None = None
+        theta_lr: float | None = None
+        gamma: float | None = None
+        theta_lr_decay: bool | None = None
+        buffer_size: int | None = None
+
+    with pytest.raises(TypeError, match=r"NoValidation has no option for the task defaults \['validation_episodes'\]"):
+        rl_common.with_task_defaults(NoValidation())
+    for script in (mpc_td3, mpc_ddpg, mpc_sac):  # the scripts have them all
+        assert rl_common.with_task_defaults(script.Args(env="hvac")).validation_episodes == envs.rl_defaults("hvac").validation_episodes

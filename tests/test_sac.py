@@ -447,3 +447,16 @@ def test_hostile_pickle_and_foreign_models_are_rejected(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="not a model of mpc_td3.py, written by mpc_sac.py"):
         sac_run = mpc_sac.main(mpc_sac.Args(env="linear_system", actor="mlp", **{**TINY, "total_timesteps": 60}))
         mpc_td3.main(mpc_td3.Args(eval_model=sac_run.outputs["checkpoint (θ, networks)"]))
+
+
+def test_resume_of_a_checkpoint_from_before_entropy_keeps_sac_as_written(tmp_path, monkeypatch):
+    """A run checkpointed before --entropy existed trained with the squashed action's entropy; --resume
+    continues it with that entropy, not with today's default."""
+    monkeypatch.chdir(tmp_path)
+    stopped = mpc_sac.main(mpc_sac.Args(env="linear_system", seed=2, **TINY), stop_after=120)
+    path = f"runs/{stopped.run_name}/checkpoint.cleanrl_model"
+    checkpoint = torch.load(path, weights_only=True)
+    assert checkpoint["args"].pop("entropy") == "noise"
+    torch.save(checkpoint, path)  # the earlier layout: no entropy among the saved arguments
+    mpc_sac.main(mpc_sac.Args(resume=f"runs/{stopped.run_name}"))
+    assert torch.load(path, weights_only=True)["args"]["entropy"] == mpc_sac.ENTROPY_BEFORE_THE_OPTION == "squashed"
