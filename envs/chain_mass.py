@@ -576,6 +576,8 @@ RL_DEFAULTS = TaskDefaults(
     learn=("k", "d"),  # the springs and dampers
     positive=("q_diag", "r_diag", "k", "l", "d", "m"),
     theta_lr=1e-3,  # relative steps of 0.1 % on the exp-parameterized θ
+    # the θ guard: seeds 1-5 end at -0.1891 with it, -0.1896 without (docs/defaults.md#chain_mass)
+    validation_episodes=5,
     total_timesteps=6000,  # the MPC actor needs about 4500 steps after actor_starts
     horizon=10,
     episode_length_option="max_episode_steps",

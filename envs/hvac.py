@@ -253,7 +253,8 @@ RL_DEFAULTS = TaskDefaults(
     theta_lr_decay=True,
     # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)
     validation_episodes=5,
-    total_timesteps=3000,  # 10 episodes of N_DAYS days
+    # 20 episodes of N_DAYS days: at 3000 the decaying step still gained at every evaluation (docs/defaults.md#hvac)
+    total_timesteps=6000,
     horizon=FORECAST_HORIZON,
     gamma=0.99,  # the critic sees ~25 h ahead, the daily price and weather cycle (docs/defaults.md#hvac)
     # α = 1: at 1e-4 the back-off does not move in 30 episodes; seeds 1-3 gain 2 % (docs/defaults.md#hvac)

@@ -164,7 +164,8 @@ RL_DEFAULTS = TaskDefaults(
     buffer_size=400,
     # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)
     validation_episodes=5,
-    total_timesteps=3000,
+    # 60 episodes: the decay spread over 4500 actor steps keeps the early step near 1e-4, where the gain is (docs/defaults.md#linear_system)
+    total_timesteps=6000,
     horizon=10,
     q_learning=QLearningDefaults(
         # the paper's case study (section 5.2) with its stated settings

@@ -67,6 +67,8 @@ def test_readme_quotes_the_scripts_defaults():
 # ---------------------------------------------------------------- the results table
 
 GRID_CSV = ROOT / "benchmarks/results/learning_curves_defaults/learning_curves.csv"
+# the MPC-SAC grid ran at the task defaults of commit 60e201c (before the longer budgets), next to MPC-TD3's rows of then
+SAC_GRID_CSV = ROOT / "benchmarks/results/learning_curves_60e201c/learning_curves.csv"
 RESULT_ROW = re.compile(r"^\| (linear_system|hvac|cartpole|chain_mass|cstr)\b[^|]* \| (.*?) \| (.*?) \| (.*?) \| (.*?) \|$", re.M)
 NUMBER = r"[−-]\d+(?:\.\d+)?"
 
@@ -94,10 +96,10 @@ def close(quoted: str, value: float) -> bool:
     return abs(num(quoted) - value) <= 1.0001 * 10.0**-decimals
 
 
-def grid() -> tuple[dict, dict]:
-    """From the committed grid: the untrained MPC's return per task and the final returns per (task, method) by seed."""
+def grid(path: Path = GRID_CSV) -> tuple[dict, dict]:
+    """From a committed grid: the untrained MPC's return per task and the final returns per (task, method) by seed."""
     last, untrained = {}, {}
-    for row in csv.DictReader(GRID_CSV.open()):
+    for row in csv.DictReader(path.open()):
         key = (row["task"], row["method"], int(row["seed"]))
         if row["step"] == "0":
             untrained[row["task"]] = float(row["eval_return"])
@@ -145,7 +147,7 @@ def test_sac_table_is_the_committed_grid():
     """The README's MPC-SAC table: untrained, MPC-TD3 and MPC-SAC finals (mean ± std) from the grid's CSV."""
     rows = results_rows(README, "| final θ, seeds 1–5 | untrained | MPC-TD3 | MPC-SAC |")
     assert sorted(rows) == sorted(["linear_system", "hvac", "cartpole", "chain_mass", "cstr"])
-    untrained, finals = grid()
+    untrained, finals = grid(SAC_GRID_CSV)
     for task, (cell_untrained, cell_td3, cell_sac, cell_beats) in rows.items():
         assert close(re.match(NUMBER, cell_untrained).group(), untrained[task]), (task, cell_untrained)
         check_final(cell_td3, finals[(task, "MPC-TD3")], f"SAC table {task} MPC-TD3")
