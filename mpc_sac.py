@@ -52,7 +52,7 @@ from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, ValidationGuard,
                        envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args,
-                       theta_entry_groups, validate_args, with_task_defaults, with_theta_bounds)
+                       theta_entry_groups, theta_learning_rate, validate_args, with_task_defaults, with_theta_bounds)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -195,21 +195,23 @@ def noise_log_prob(noise, log_std):
     return (-0.5 * noise**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
-def squashed_gaussian(mean, log_std, noise=None, entropy: str = "squashed"):
-    """y = tanh(z), z = mean + σ·noise (noise ~ N(0, 1) drawn if None): (y, log p(y)) with the
-    log-density summed over the last dimension, in y's units (y ∈ (−1, 1)); y = bias + scale·y'
-    has the density p(y) / Π scale. log(1 − tanh²z) = 2(log 2 − z − softplus(−2z)) (exact,
-    finite for every z; CleanRL's log(1 − y² + 1e-6) instead). entropy "noise": log p is instead the
-    density of z (noise_log_prob), which does not depend on the mean."""
+def squashed_gaussian(mean, log_std, noise=None, entropy: str = "squashed", scale=1.0, bias=0.0):
+    """a = bias + scale·tanh(z), z = mean + σ·noise (noise ~ N(0, 1) drawn if None): (a, log p(a)),
+    the log-density summed over the last dimension, in a's units (p(a) = p(tanh z) / Π scale).
+    log(1 − tanh²z) = 2(log 2 − z − softplus(−2z)) (exact, finite for every z; CleanRL's
+    log(1 − y² + 1e-6) instead). entropy "noise": log p is instead the density of z
+    (noise_log_prob), which depends neither on the mean nor on the box."""
     std = log_std.exp()
     if noise is None:
         noise = torch.randn_like(mean)
     z = mean + std * noise
+    a = bias + scale * torch.tanh(z)
     log_prob = noise_log_prob(noise, log_std)
     if entropy == "noise":
-        return torch.tanh(z), log_prob
+        return a, log_prob
     log_det = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
-    return torch.tanh(z), log_prob - log_det.sum(-1)
+    log_scale = torch.log(torch.as_tensor(scale, dtype=mean.dtype)).expand(mean.shape[-1:])
+    return a, log_prob - log_det.sum(-1) - log_scale.sum()
 
 
 def log_std_of(raw):
@@ -274,8 +276,7 @@ class Actor(ActionBox):
     def get_action(self, x, warm_starts=None, noise=None):
         """(a, log π(a|s)) with a sampled (reparameterized)."""
         mean, log_std = self.distribution(x)
-        y, log_prob = squashed_gaussian(mean, log_std, noise)
-        return y * self.action_scale + self.action_bias, log_prob - torch.log(self.action_scale).sum()
+        return squashed_gaussian(mean, log_std, noise, scale=self.action_scale, bias=self.action_bias)
 
     def forward(self, x, warm_starts=None):
         """The deterministic action, the squashed mean."""
@@ -325,8 +326,8 @@ class MPCActor(MPCInputs, BoundedTheta):
             u0 = self.solve(obs, self.theta(), warm_starts).to(self.log_std_raw.dtype)
         scale, bias = self.box.action_scale.to(u0.dtype), self.box.action_bias.to(u0.dtype)
         mean = atanh_inside((u0 - bias) / scale)
-        y, log_prob = squashed_gaussian(mean, log_std_of(self.log_std_raw).expand_as(mean), noise, self.entropy)
-        return bias + scale * y, log_prob - (torch.log(scale).sum() if self.entropy == "squashed" else 0.0)
+        log_std = log_std_of(self.log_std_raw).expand_as(mean)
+        return squashed_gaussian(mean, log_std, noise, self.entropy, scale=scale, bias=bias)
 
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
         """The optimizer's parameter groups, the decayed one (θ) first."""
@@ -529,7 +530,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     if checkpoint is None:
         run.add_evaluation(0, *evaluate(actor, eval_env, args.eval_episodes, args.eval_seed))  # the untrained actor
         if guard is not None:
-            writer.add_scalar("eval/validation_return", guard.check()[0], 0)  # θ0: the best validated θ so far
+            guard.check_and_log(writer, 0)  # θ0: the best validated θ so far
         start_time = time.time()
 
         # TRY NOT TO MODIFY: start the game
@@ -678,9 +679,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
                         if mpc is not None:  # θ's step (mpc-param: the network's): decaying to 0, halved at each put-back
-                            remaining = 1.0 - (global_step - actor_starts) / max(args.total_timesteps - actor_starts, 1)
-                            actor_optimizer.param_groups[0]["lr"] = decayed_lr * (max(remaining, 0.0) if theta_lr_decay
-                                                                                  else 1.0) * (guard.step_scale if guard else 1.0)
+                            actor_optimizer.param_groups[0]["lr"] = theta_learning_rate(
+                                decayed_lr, global_step, actor_starts, args.total_timesteps, theta_lr_decay, guard)
                         actor_optimizer.step()
                         actor.project()  # θ back into its bounds
                         if mpc is not None:
@@ -725,9 +725,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
         if evaluate_now and not stats.interrupted:  # (an interrupted MPC fails every solve)
             t0 = time.perf_counter()
             if guard is not None and global_step > actor_starts:
-                validation_return, put_back = guard.check()
-                writer.add_scalar("eval/validation_return", validation_return, global_step)
-                writer.add_scalar("eval/theta_put_back", float(put_back), global_step)
+                guard.check_and_log(writer, global_step)
             eval_return, eval_violation = evaluate(actor, eval_env, args.eval_episodes, args.eval_seed)
             timers["evaluation"] += time.perf_counter() - t0
             run.add_evaluation(global_step, eval_return, eval_violation, training_state)  # checkpoint, CSV, best model

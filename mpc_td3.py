@@ -44,7 +44,7 @@ from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MLPPolicy, MPCLayerPolicy, MPCStats, RunFolder, TargetMPCActor,
                        TrainResult, ValidationGuard, envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean,
-                       restore_envs, saved_args, validate_args, with_task_defaults)
+                       restore_envs, saved_args, theta_learning_rate, validate_args, with_task_defaults)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -314,7 +314,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     if checkpoint is None:
         run.add_evaluation(0, *evaluate(actor, eval_env, args.eval_episodes, args.eval_seed))  # the untrained actor
         if guard is not None:
-            writer.add_scalar("eval/validation_return", guard.check()[0], 0)  # θ0: the best validated θ so far
+            guard.check_and_log(writer, 0)  # θ0: the best validated θ so far
         start_time = time.time()
 
         # TRY NOT TO MODIFY: start the game
@@ -460,9 +460,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
                         if mpc is not None:  # the θ step: decaying to 0 at the budget, halved at each θ put back
-                            remaining = 1.0 - (global_step - actor_starts) / max(args.total_timesteps - actor_starts, 1)
-                            actor_optimizer.param_groups[0]["lr"] = args.theta_lr * (max(remaining, 0.0) if theta_lr_decay else 1.0) \
-                                * (guard.step_scale if guard is not None else 1.0)
+                            actor_optimizer.param_groups[0]["lr"] = theta_learning_rate(
+                                args.theta_lr, global_step, actor_starts, args.total_timesteps, theta_lr_decay, guard)
                         actor_optimizer.step()
                         actor.project()  # θ back into its bounds
                         stats.count_policy_gradients(actor.last_solutions, actor.n_degenerate)
@@ -496,9 +495,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
         if evaluate_now and not stats.interrupted:  # (an interrupted MPC fails every solve)
             t0 = time.perf_counter()
             if guard is not None and global_step > actor_starts:
-                validation_return, put_back = guard.check()
-                writer.add_scalar("eval/validation_return", validation_return, global_step)
-                writer.add_scalar("eval/theta_put_back", float(put_back), global_step)
+                guard.check_and_log(writer, global_step)
             eval_return, eval_violation = evaluate(actor, eval_env, args.eval_episodes, args.eval_seed)
             timers["evaluation"] += time.perf_counter() - t0
             run.add_evaluation(global_step, eval_return, eval_violation, training_state)  # checkpoint, CSV, best model

@@ -200,18 +200,19 @@ def masked_mean(values, mask):
     return (values * mask).sum() / mask.sum().clamp(min=1)
 
 
+# the options of mpc_td3.py / mpc_ddpg.py / mpc_sac.py that default (at None) to the task's (envs.TaskDefaults)
+TASK_DEFAULT_OPTIONS = ("horizon", "learn", "solver", "theta_bounds", "total_timesteps", "theta_lr", "gamma",
+                        "theta_lr_decay", "buffer_size", "validation_episodes")
+
+
 def with_task_defaults(args):
-    """args (of mpc_td3.py, mpc_ddpg.py or mpc_sac.py) with each option left at None set to the task's
-    default (envs.rl_defaults)."""
+    """args (of mpc_td3.py, mpc_ddpg.py or mpc_sac.py) with each option of TASK_DEFAULT_OPTIONS left at
+    None set to the task's default (envs.rl_defaults)."""
     task = envs.rl_defaults(args.env)
-    defaults = {"horizon": task.horizon, "learn": task.learn, "solver": task.solver, "theta_bounds": task.theta_bounds,
-                "total_timesteps": task.total_timesteps, "theta_lr": task.theta_lr, "gamma": task.gamma,
-                "theta_lr_decay": task.theta_lr_decay, "buffer_size": task.buffer_size,
-                "validation_episodes": task.validation_episodes}
-    missing = [key for key in defaults if not hasattr(args, key)]
+    missing = [key for key in TASK_DEFAULT_OPTIONS if not hasattr(args, key)]
     if missing:  # a script's Args must offer every task default (a misspelt field would be skipped silently)
         raise TypeError(f"{type(args).__name__} has no option for the task defaults {missing}")
-    return replace(args, **{key: value for key, value in defaults.items() if getattr(args, key) is None})
+    return replace(args, **{key: getattr(task, key) for key in TASK_DEFAULT_OPTIONS if getattr(args, key) is None})
 
 
 def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
@@ -329,6 +330,14 @@ class ValidationGuard:
         self.reverts += 1
         return value, True
 
+    def check_and_log(self, writer, step: int) -> bool:
+        """check(), its validation return and whether θ was put back written to TensorBoard at `step`
+        (eval/validation_return, eval/theta_put_back); returns whether θ was put back."""
+        validation_return, put_back = self.check()
+        writer.add_scalar("eval/validation_return", validation_return, step)
+        writer.add_scalar("eval/theta_put_back", float(put_back), step)
+        return put_back
+
     def state_dict(self) -> dict:
         """(step_scale follows from reverts; it is written for a reader of the checkpoint)"""
         return {"best_return": self.best_return, "best_parameters": [p.clone() for p in self.best_parameters],
@@ -339,6 +348,14 @@ class ValidationGuard:
         best = state["best_parameters"] if "best_parameters" in state else [state["best_theta_raw"]]
         self.best_return, self.best_parameters = state["best_return"], [p.clone() for p in best]
         self.reverts = state["reverts"]
+
+
+def theta_learning_rate(theta_lr: float, step: int, actor_starts: int, total_timesteps: int, decay: bool,
+                        guard: ValidationGuard | None) -> float:
+    """The θ step's learning rate at env step `step`: theta_lr, decaying linearly to 0 at the budget if
+    `decay` (from actor_starts), times the guard's step_scale (halved at each θ put back)."""
+    remaining = 1.0 - (step - actor_starts) / max(total_timesteps - actor_starts, 1)
+    return theta_lr * (max(remaining, 0.0) if decay else 1.0) * (guard.step_scale if guard is not None else 1.0)
 
 
 def write_evaluations(path: str, evaluations: list[tuple[int, float, float]]):

@@ -159,18 +159,10 @@ def test_td3_ddpg_defaults_are_the_tasks(task):
 
 def test_task_defaults_need_every_option():
     """A script's Args without a field for a task default is an error naming it, not a skipped default."""
-    @dataclasses.dataclass
-    class NoValidation:
-        env: str = "hvac"
-        horizon: int | None = None
-        learn: tuple | None = None
-        solver: str | None = None
-        theta_bounds: tuple | None = None
-        total_timesteps: int | None = None
-        theta_lr: float | None = None
-        gamma: float | None = None
-        theta_lr_decay: bool | None = None
-        buffer_size: int | None = None
+    kept = [(field.name, field.type, field.default) for field in dataclasses.fields(mpc_td3.Args)
+            if field.name == "env" or field.name in rl_common.TASK_DEFAULT_OPTIONS and field.name != "validation_episodes"]
+    NoValidation = dataclasses.make_dataclass("NoValidation", kept)
+    assert len(kept) == len(rl_common.TASK_DEFAULT_OPTIONS)  # env and all but one of the options
 
     with pytest.raises(TypeError, match=r"NoValidation has no option for the task defaults \['validation_episodes'\]"):
         rl_common.with_task_defaults(NoValidation())

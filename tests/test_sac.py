@@ -149,6 +149,14 @@ def test_squashed_gaussian_is_finite_far_out():
     z = mean + log_std.exp() * noise
     expected = torch.distributions.Normal(mean, log_std.exp()).log_prob(z) - torch.log(1 - torch.tanh(z) ** 2)
     torch.testing.assert_close(mpc_sac.squashed_gaussian(mean, log_std, noise)[1], expected.sum(-1))
+    # in a box bias + scale·y the density is p(y) / scale (a's units); the noise's density has no box in it
+    scale, bias = torch.tensor([3.0], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64)
+    a, log_prob = mpc_sac.squashed_gaussian(mean, log_std, noise, scale=scale, bias=bias)
+    torch.testing.assert_close(a, 1.0 + 3.0 * torch.tanh(z))
+    torch.testing.assert_close(log_prob, expected.sum(-1) - math.log(3.0))
+    _, log_prob_noise = mpc_sac.squashed_gaussian(mean, log_std, noise, "noise", scale=scale, bias=bias)
+    torch.testing.assert_close(log_prob_noise, torch.distributions.Normal(0.0, log_std.exp()).log_prob(
+        log_std.exp() * noise).sum(-1))
 
 
 
