@@ -37,7 +37,7 @@ from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MLPPolicy, MPCLayerPolicy, MPCStats, RunFolder, TargetMPCActor,
                        TrainResult, ValidationGuard, envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean,
-                       restore_envs, saved_args, theta_learning_rate, validate_args, with_task_defaults)
+                       restore_envs, saved_args, THETA_OPTIMIZERS, theta_learning_rate, validate_args, with_task_defaults)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
@@ -98,6 +98,9 @@ class Args:
     """the learning rate of the MPC actor's raw θ (None: the task's RL_DEFAULTS.theta_lr)"""
     theta_lr_decay: bool | None = None
     """decay the MPC actor's learning rate linearly to 0 (None: the task's; measured: docs/defaults.md#theta-lr-decay)"""
+    theta_optimizer: Literal["adam", "shared-scale-adam"] | None = None
+    """the optimizer of the MPC actor's raw θ: Adam, or Adam with one scale per θ tensor, which steps along the
+    averaged gradient (None: the task's RL_DEFAULTS.theta_optimizer; measured: docs/defaults.md#theta-optimizer)"""
     buffer_size: int | None = None
     """the replay memory buffer size (None: the task's RL_DEFAULTS.buffer_size; measured: docs/defaults.md#buffer-size)"""
     gamma: float | None = None
@@ -268,7 +271,8 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     qf1_target = QNetwork(eval_env)
     qf1_target.load_state_dict(qf1.state_dict())
     q_optimizer = torch.optim.Adam(list(qf1.parameters()), lr=args.learning_rate)
-    actor_optimizer = torch.optim.Adam(list(actor.parameters()), lr=args.learning_rate if mpc is None else args.theta_lr)
+    theta_optimizer = torch.optim.Adam if mpc is None else THETA_OPTIMIZERS[args.theta_optimizer]
+    actor_optimizer = theta_optimizer(list(actor.parameters()), lr=args.learning_rate if mpc is None else args.theta_lr)
     networks = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf1_target": qf1_target}
     optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
     # the θ guard: validates θ (own env, draws no random numbers) and puts back the best validated one

@@ -52,15 +52,13 @@ from checkpointing import release_signals, stop_on_signals
 from mpc_core import DEFAULT_TIME_LIMIT, MPCLayer
 from rl_common import (BoundedTheta, Episodes, EvalResult, MPCLayerPolicy, MPCStats, RunFolder, TrainResult, ValidationGuard,
                        envs_state, evaluate, evaluate_saved_model, load_checkpoint, masked_mean, restore_envs, saved_args,
-                       theta_entry_groups, theta_learning_rate, validate_args, with_task_defaults, with_theta_bounds)
+                       theta_entry_groups, THETA_OPTIMIZERS, theta_learning_rate, validate_args, with_task_defaults, with_theta_bounds)
 from training_support import PhaseProgress, ReplayBuffer, any_multiple, make_training_envs, store_pending, training_phases
 
 LOG_EVERY = 100  # env steps between TensorBoard scalars
 INPUT_STD_MIN = 1e-3  # floor of the input standardization (critics, parameter network)
 LOG_STD_MAX, LOG_STD_MIN = 2, -5  # CleanRL's range of the Gaussian's log σ (pre-tanh units)
 MEAN_EDGE = 1e-3  # an MPC action (or θ0) on its box's bound is a mean this far inside it (atanh(±1) is infinite)
-# the entropy of a run checkpointed before --entropy existed: SAC as written (--resume continues it so)
-ENTROPY_BEFORE_THE_OPTION = "squashed"
 SCRIPT = os.path.basename(__file__)[: -len(".py")]  # saved in each model; --eval-model accepts only this script's
 TaskName = Literal[tuple(envs.TASKS)]  # any registered task (envs/__init__.py)
 
@@ -135,6 +133,10 @@ class Args:
     """(--actor mpc) the learning rate of the MPC's raw θ (None: the task's RL_DEFAULTS.theta_lr)"""
     theta_lr_decay: bool | None = None
     """decay the MPC actors' θ learning rate (mpc-param: the network's) linearly to 0 (None: the task's)"""
+    theta_optimizer: Literal["adam", "shared-scale-adam"] | None = None
+    """--actor mpc: the optimizer of the MPC actor's raw θ: Adam, or Adam with one scale per θ tensor, which steps
+    along the averaged gradient (None: the task's RL_DEFAULTS.theta_optimizer; docs/defaults.md#theta-optimizer;
+    the networks of mlp and mpc-param keep Adam)"""
     buffer_size: int | None = None
     """the replay memory buffer size (None: the task's RL_DEFAULTS.buffer_size)"""
     gamma: float | None = None
@@ -331,7 +333,8 @@ class MPCActor(MPCInputs, BoundedTheta):
 
     def policy_groups(self, theta_lr: float, policy_lr: float) -> list[dict]:
         """The optimizer's parameter groups, the decayed one (θ) first."""
-        return [{"params": [self.theta_raw], "lr": theta_lr}, {"params": [self.log_std_raw], "lr": policy_lr}]
+        return [{"params": [self.theta_raw], "lr": theta_lr},  # (σ: per-entry scales with either --theta-optimizer)
+                {"params": [self.log_std_raw], "lr": policy_lr, "shared_scale": False}]
 
 
 def theta_box(mpc, positive: tuple[str, ...], bounds: tuple[str, ...], scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -451,8 +454,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     checkpoint = None
     if args.resume is not None:  # the run's own arguments, and its state at the checkpoint's step
         checkpoint = load_checkpoint(args.resume.rstrip("/"), SCRIPT, Args)
-        old_layout = {} if "entropy" in checkpoint["args"] else {"entropy": ENTROPY_BEFORE_THE_OPTION}
-        args = saved_args(checkpoint, Args, resume=args.resume.rstrip("/"), **old_layout)
+        args = saved_args(checkpoint, Args, resume=args.resume.rstrip("/"))
     args = with_task_defaults(args)
 
     # TRY NOT TO MODIFY: seeding
@@ -490,7 +492,7 @@ def main(args: Args, stop_after: int | None = None) -> TrainResult | EvalResult:
     qf2_target.load_state_dict(qf2.state_dict())
     q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
     groups = actor.parameters() if mpc is None else actor.policy_groups(args.theta_lr, args.policy_lr)
-    actor_optimizer = torch.optim.Adam(groups, lr=args.policy_lr)
+    actor_optimizer = (THETA_OPTIMIZERS[args.theta_optimizer] if args.actor == "mpc" else torch.optim.Adam)(groups, lr=args.policy_lr)
     decayed_lr = actor_optimizer.param_groups[0]["lr"]
 
     # Automatic entropy tuning (α starts at --alpha; CleanRL starts at 1)

@@ -127,6 +127,46 @@ class MPCLayerPolicy:
         return torch.as_tensor(np.stack([state for state, _ in inputs])), p_stage
 
 
+class SharedScaleAdam(torch.optim.Optimizer):
+    """Adam with one second-moment scale per parameter tensor (the mean of g² over its entries)
+    instead of one per entry: the step lr·m̂ / (√v̂ + eps) has the direction of the averaged gradient
+    m̂, and an RMS length per entry of at most lr, as Adam's. Per-entry Adam divides each entry of θ's
+    gradient by its own scale, which turns the step away from the gradient: benchmarks/
+    policy_gradient_check.py measured the cosine of Adam's θ step with ∇J at 0.30-0.59 on cartpole
+    where the critic's policy gradient had 0.99 (docs/defaults.md#theta-optimizer). A param group
+    with shared_scale=False is plain per-entry Adam. State per tensor: step, exp_avg (its shape),
+    exp_avg_sq (0-d if shared)."""
+
+    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        if not (lr > 0 and 0 <= betas[0] < 1 and 0 <= betas[1] < 1 and eps >= 0):
+            raise ValueError(f"SharedScaleAdam needs lr > 0, betas in [0, 1) and eps >= 0, got {lr}, {betas}, {eps}")
+        super().__init__(params, {"lr": lr, "betas": tuple(betas), "eps": eps, "shared_scale": True})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        loss = None if closure is None else closure()
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            for p in (p for p in group["params"] if p.grad is not None):
+                state = self.state[p]
+                square = p.grad.square().mean() if group["shared_scale"] else p.grad.square()
+                if not state:
+                    state.update(step=torch.zeros((), dtype=torch.float64), exp_avg=torch.zeros_like(p),
+                                 exp_avg_sq=torch.zeros_like(square))
+                state["step"] += 1
+                t = float(state["step"])
+                state["exp_avg"].mul_(beta1).add_(p.grad, alpha=1 - beta1)
+                state["exp_avg_sq"].mul_(beta2).add_(square, alpha=1 - beta2)
+                m_hat = state["exp_avg"] / (1 - beta1**t)
+                v_hat = state["exp_avg_sq"] / (1 - beta2**t)
+                p.add_(m_hat / (v_hat.sqrt() + group["eps"]), alpha=-group["lr"])
+        return loss
+
+
+# --theta-optimizer: the optimizer of the MPC actor's raw θ (docs/defaults.md#theta-optimizer)
+THETA_OPTIMIZERS = {"adam": torch.optim.Adam, "shared-scale-adam": SharedScaleAdam}
+
+
 class BoundedTheta(nn.Module):
     """The learnable θ of an MPC actor: θ = transform(theta_raw), and the optimizer acts on theta_raw.
 
@@ -202,7 +242,9 @@ def masked_mean(values, mask):
 
 # the options of mpc_td3.py / mpc_ddpg.py / mpc_sac.py that default (at None) to the task's (envs.TaskDefaults)
 TASK_DEFAULT_OPTIONS = ("horizon", "learn", "solver", "theta_bounds", "total_timesteps", "theta_lr", "gamma",
-                        "theta_lr_decay", "buffer_size", "validation_episodes")
+                        "theta_lr_decay", "theta_optimizer", "buffer_size", "validation_episodes")
+# what a run saved before an option existed trained with (saved_args: --resume and --eval-model read it so)
+OPTIONS_BEFORE_THEY_EXISTED = {"theta_optimizer": "adam", "entropy": "squashed"}  # (entropy: mpc_sac.py's)
 
 
 def with_task_defaults(args):
@@ -231,6 +273,7 @@ def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):
         ("--total-timesteps", args.total_timesteps is None or args.total_timesteps >= 0, "≥ 0"),
         *([("--learning-rate", args.learning_rate > 0, "> 0")] if hasattr(args, "learning_rate") else []),
         ("--theta-lr", args.theta_lr is None or args.theta_lr > 0, "> 0"),
+        ("--theta-optimizer", args.theta_optimizer in (None, *THETA_OPTIMIZERS), f"one of {', '.join(THETA_OPTIMIZERS)}"),
         ("--buffer-size", args.buffer_size is None or args.buffer_size >= 1, "≥ 1"),
         ("--gamma", args.gamma is None or 0 <= args.gamma <= 1, "in [0, 1]"),
         ("--tau", 0 < args.tau <= 1, "in (0, 1]"),
@@ -408,9 +451,12 @@ def load_model(path: str, script: str, args_class: type, flag: str = "--eval-mod
 
 
 def saved_args(checkpoint: dict, args_class: type, **changes):
-    """The saved model's arguments as an args_class (lists back to tuples), with changes."""
-    return args_class(**{**{key: tuple(value) if isinstance(value, list) else value
-                            for key, value in checkpoint["args"].items()}, **changes})
+    """The saved model's arguments as an args_class (lists back to tuples), with changes; an option
+    the model was saved without takes OPTIONS_BEFORE_THEY_EXISTED's value (what it trained with)."""
+    known = {f.name for f in fields(args_class)}
+    before = {key: value for key, value in OPTIONS_BEFORE_THEY_EXISTED.items() if key in known}
+    return args_class(**{**before, **{key: tuple(value) if isinstance(value, list) else value
+                                      for key, value in checkpoint["args"].items()}, **changes})
 
 
 def load_checkpoint(run_dir: str, script: str, args_class: type) -> dict:

@@ -160,6 +160,9 @@ RL_DEFAULTS = TaskDefaults(
     # a decaying step keeps the gain: the critic's policy gradient turns once the MPC has improved
     # (docs/defaults.md#theta-lr-decay)
     theta_lr_decay=True,
+    # Adam with one scale for θ: steps along the averaged policy gradient, which per-entry Adam turns
+    # away from (docs/defaults.md#theta-optimizer)
+    theta_optimizer="shared-scale-adam",
     # the 400 newest transitions: the critic lags θ and forgets older policies sooner (docs/defaults.md#buffer-size)
     buffer_size=400,
     # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)

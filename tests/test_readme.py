@@ -36,13 +36,14 @@ def test_readme_quotes_the_scripts_defaults():
     text = " ".join(README.split())
     import envs
 
-    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\d.]+) \| ([\w ]+) \| ([\de.-]+) \| (yes|no) \| (\d+) \| ([\w –]+) \|$",
+    rows = re.findall(r"^\| (\w+) \| (\d+) \| (\w+) \| (\d+) \| ([\d.]+) \| ([\w ]+) \| ([\de.-]+) \| (yes|no) \| ([\w-]+) \| (\d+) \| ([\w –]+) \|$",
                       README, re.M)
     assert sorted(row[0] for row in rows) == sorted(envs.TASKS), "the README's table of the tasks' RL defaults"
-    for task, horizon, solver, steps, gamma, learn, theta_lr, decay, guard, positive in rows:
+    for task, horizon, solver, steps, gamma, learn, theta_lr, decay, optimizer, guard, positive in rows:
         defaults = envs.rl_defaults(task)
         assert (defaults.horizon, defaults.total_timesteps, defaults.gamma, defaults.theta_lr, defaults.theta_lr_decay,
-                defaults.validation_episodes) == (int(horizon), int(steps), float(gamma), float(theta_lr), decay == "yes", int(guard))
+                defaults.theta_optimizer, defaults.validation_episodes) == \
+            (int(horizon), int(steps), float(gamma), float(theta_lr), decay == "yes", optimizer, int(guard))
         assert defaults.learn == tuple(learn.split())
         mpc = envs.make_mpc(task, N=int(horizon))  # the solver "auto" picks at the scripts' horizon
         assert mpc.solver.lower() == (defaults.solver or mpc.solver).lower() == solver.lower()

@@ -457,14 +457,18 @@ def test_hostile_pickle_and_foreign_models_are_rejected(tmp_path, monkeypatch):
         mpc_td3.main(mpc_td3.Args(eval_model=sac_run.outputs["checkpoint (θ, networks)"]))
 
 
-def test_resume_of_a_checkpoint_from_before_entropy_keeps_sac_as_written(tmp_path, monkeypatch):
-    """A run checkpointed before --entropy existed trained with the squashed action's entropy; --resume
-    continues it with that entropy, not with today's default."""
+def test_resume_of_a_checkpoint_from_before_the_options_keeps_sac_as_written(tmp_path, monkeypatch):
+    """A run checkpointed before --entropy and --theta-optimizer existed trained with the squashed
+    action's entropy and Adam; --resume continues it with those, not with today's defaults."""
     monkeypatch.chdir(tmp_path)
-    stopped = mpc_sac.main(mpc_sac.Args(env="linear_system", seed=2, **TINY), stop_after=120)
+    stopped = mpc_sac.main(mpc_sac.Args(env="linear_system", seed=2, theta_optimizer="adam", **TINY), stop_after=120)
     path = f"runs/{stopped.run_name}/checkpoint.cleanrl_model"
     checkpoint = torch.load(path, weights_only=True)
     assert checkpoint["args"].pop("entropy") == "noise"
-    torch.save(checkpoint, path)  # the earlier layout: no entropy among the saved arguments
+    assert checkpoint["args"].pop("theta_optimizer") == "adam"  # (linear_system's default today: shared-scale-adam)
+    torch.save(checkpoint, path)  # the earlier layout: no entropy, no θ optimizer among the saved arguments
     mpc_sac.main(mpc_sac.Args(resume=f"runs/{stopped.run_name}"))
-    assert torch.load(path, weights_only=True)["args"]["entropy"] == mpc_sac.ENTROPY_BEFORE_THE_OPTION == "squashed"
+    resumed = torch.load(path, weights_only=True)
+    assert resumed["args"]["entropy"] == rl_common.OPTIONS_BEFORE_THEY_EXISTED["entropy"] == "squashed"
+    assert resumed["args"]["theta_optimizer"] == "adam"
+    assert resumed["resume"]["optimizers"]["actor_optimizer"]["state"][0]["exp_avg_sq"].numel() > 1  # Adam's, per entry

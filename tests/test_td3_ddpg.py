@@ -313,12 +313,14 @@ def validation_return(script, args, theta: dict) -> float:
 
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg, mpc_sac], ids=["td3", "ddpg", "sac"])
 def test_validation_guard_never_ends_worse_than_theta0(script, tmp_path, monkeypatch):
-    """--validation-episodes: a θ step (1e-2 on linear_system's signed θ) that ruins the MPC within
+    """--validation-episodes: an Adam θ step (1e-2 on linear_system's signed θ) that ruins the MPC within
     200 steps. Without the guard the final θ validates worse than θ0; with it, θ is put back at
     every check where it validates worse than the best so far, so the final θ validates at least as
     well as θ0 (J_val recomputed here by an actor of our own at the runs' final θ)."""
     monkeypatch.chdir(tmp_path)
-    options = dict(env="linear_system", seed=1, theta_lr=1e-2, **{**TINY, "total_timesteps": 300, "validation_episodes": None})
+    # (Adam moves every θ entry by about the learning rate: a step that ruins the MPC in 200 steps)
+    options = dict(env="linear_system", seed=1, theta_lr=1e-2, theta_optimizer="adam",
+                   **{**TINY, "total_timesteps": 300, "validation_episodes": None})
     guarded = script.main(script.Args(**{**options, **VALIDATION}))
     unguarded = script.main(script.Args(**{**options, "validation_episodes": 0}))
     base = script.Args(**options)
