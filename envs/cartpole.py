@@ -170,7 +170,10 @@ RL_DEFAULTS = TaskDefaults(
     # relative steps of 0.03 % decaying to 0: the critic stays right here, the step limits the gain (docs/defaults.md#cartpole)
     theta_lr=3e-4,
     theta_lr_decay=True,
-    total_timesteps=3000,  # 30 episodes
+    # 60 episodes with the θ guard: at 3000 every seed still improved while the step decayed to 0
+    # (docs/defaults.md#cartpole; 11 min idle)
+    total_timesteps=6000,
+    validation_episodes=5,
     horizon=20,  # 1 s of prediction swings up as well as 2 s, at 60 % of the time (docs/defaults.md#cartpole)
     # α = 1e-2: at 1e-5 m and l do not move in 30 episodes; seeds 1-3 gain 0.3-0.4 % (docs/defaults.md#cartpole)
     q_learning=QLearningDefaults(horizon=20, learning_rate=1e-2, learn=("m", "l")),

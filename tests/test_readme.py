@@ -158,7 +158,7 @@ def test_sac_table_is_the_committed_grid():
 
 
 def test_results_table_check_catches_a_wrong_number():
-    wrong = README.replace("−17.60 ± 0.03", "−17.70 ± 0.03")
+    wrong = README.replace("−17.50 ± 0.00", "−17.70 ± 0.00")
     untrained, finals = grid()
     with pytest.raises(AssertionError):
         check_final(results_rows(wrong)["cartpole"][1], finals[("cartpole", "MPC-TD3")], "cartpole")
