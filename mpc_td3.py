@@ -124,8 +124,9 @@ class Args:
     """timestep to start the MPC actor's updates, θ = θ0 until then (measured: docs/defaults.md#actor-starts)"""
     policy_frequency: int = 2
     """the frequency of training policy (delayed)"""
-    target_policy_noise: float = 0.2
-    """the scale of the target policy smoothing noise"""
+    target_policy_noise: float | None = None
+    """the scale of the target policy smoothing noise (None: the task's RL_DEFAULTS.target_policy_noise, CleanRL's
+    0.2 but on linear_system 0; measured: docs/defaults.md#target-policy-noise)"""
     noise_clip: float = 0.5
     """noise clip parameter of the Target Policy Smoothing Regularization"""
     reward_scale: float = 1.0
@@ -235,7 +236,7 @@ def build_actor(args: Args, env):
 
 def validate(args: Args):
     """Exits with one line naming the first bad argument (rl_common.validate_args; TD3's own checks last)."""
-    validate_args(args, [("--target-policy-noise", args.target_policy_noise >= 0, "≥ 0"),
+    validate_args(args, [("--target-policy-noise", args.target_policy_noise is None or args.target_policy_noise >= 0, "≥ 0"),
                          ("--noise-clip", args.noise_clip >= 0, "≥ 0")])
 
 

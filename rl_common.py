@@ -243,18 +243,21 @@ def masked_mean(values, mask):
 # the options of mpc_td3.py / mpc_ddpg.py / mpc_sac.py that default (at None) to the task's (envs.TaskDefaults)
 TASK_DEFAULT_OPTIONS = ("horizon", "learn", "solver", "theta_bounds", "total_timesteps", "theta_lr", "gamma",
                         "theta_lr_decay", "theta_optimizer", "buffer_size", "validation_episodes")
+# task defaults of options only some of the scripts have (mpc_td3.py's target policy smoothing)
+SCRIPT_TASK_DEFAULT_OPTIONS = ("target_policy_noise",)
 # what a run saved before an option existed trained with (saved_args: --resume and --eval-model read it so)
 OPTIONS_BEFORE_THEY_EXISTED = {"theta_optimizer": "adam", "entropy": "squashed"}  # (entropy: mpc_sac.py's)
 
 
 def with_task_defaults(args):
-    """args (of mpc_td3.py, mpc_ddpg.py or mpc_sac.py) with each option of TASK_DEFAULT_OPTIONS left at
-    None set to the task's default (envs.rl_defaults)."""
+    """args (of mpc_td3.py, mpc_ddpg.py or mpc_sac.py) with each option of TASK_DEFAULT_OPTIONS, and of
+    SCRIPT_TASK_DEFAULT_OPTIONS that the script has, left at None set to the task's default (envs.rl_defaults)."""
     task = envs.rl_defaults(args.env)
     missing = [key for key in TASK_DEFAULT_OPTIONS if not hasattr(args, key)]
     if missing:  # a script's Args must offer every task default (a misspelt field would be skipped silently)
         raise TypeError(f"{type(args).__name__} has no option for the task defaults {missing}")
-    return replace(args, **{key: getattr(task, key) for key in TASK_DEFAULT_OPTIONS if getattr(args, key) is None})
+    options = TASK_DEFAULT_OPTIONS + tuple(key for key in SCRIPT_TASK_DEFAULT_OPTIONS if hasattr(args, key))
+    return replace(args, **{key: getattr(task, key) for key in options if getattr(args, key) is None})
 
 
 def validate_args(args, extra_checks: list[tuple[str, bool, str]] = ()):

@@ -72,6 +72,7 @@ class TaskDefaults:
     theta_lr_decay: bool = False  # decay the θ learning rate linearly to 0 at the budget (--theta-lr-decay)
     theta_optimizer: str = "adam"  # optimizer of the MPC actor's raw θ, a key of rl_common.THETA_OPTIMIZERS (--theta-optimizer)
     buffer_size: int = 1_000_000  # TD3/DDPG replay buffer [transitions] (--buffer-size)
+    target_policy_noise: float = 0.2  # TD3's target policy smoothing noise, CleanRL's 0.2 (mpc_td3.py --target-policy-noise)
     validation_episodes: int = 0  # TD3/DDPG: validation episodes of the θ guard, 0: none (--validation-episodes)
     positive: tuple[str, ...] = ()  # θ groups kept positive, θ = exp(raw) or raw² (the rest: θ = raw)
     theta_bounds: tuple[str, ...] = ()  # box bounds 'name=lo,hi' on θ (--theta-bounds)

@@ -163,6 +163,8 @@ RL_DEFAULTS = TaskDefaults(
     # Adam with one scale for θ: steps along the averaged policy gradient, which per-entry Adam turns
     # away from (docs/defaults.md#theta-optimizer)
     theta_optimizer="shared-scale-adam",
+    # no TD3 target policy smoothing: noise 0.2 on actions in [-1, 1] smooths the critic's ∂Q/∂a away (docs/defaults.md#target-policy-noise)
+    target_policy_noise=0.0,
     # the 400 newest transitions: the critic lags θ and forgets older policies sooner (docs/defaults.md#buffer-size)
     buffer_size=400,
     # the θ guard: a θ that validates worse than the best so far is put back (docs/defaults.md#validation-episodes)

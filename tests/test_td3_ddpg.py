@@ -341,3 +341,14 @@ def test_validation_guard_never_ends_worse_than_theta0(script, tmp_path, monkeyp
                            "reverts": saved["reverts"]})
     assert guard.best_return == saved["best_return"] and guard.reverts == saved["reverts"]
     torch.testing.assert_close(guard.best_parameters[0], saved["best_parameters"][0], rtol=0, atol=0)
+
+
+def test_target_policy_noise_is_a_task_default_of_td3_only():
+    """TD3's target policy smoothing: CleanRL's 0.2, but 0 on linear_system (RL_DEFAULTS; measured:
+    docs/defaults.md#target-policy-noise); --target-policy-noise overrides; DDPG has no such option."""
+    assert mpc_td3.with_task_defaults(mpc_td3.Args(env="linear_system")).target_policy_noise == 0.0
+    assert mpc_td3.with_task_defaults(mpc_td3.Args(env="chain_mass")).target_policy_noise == 0.2
+    assert mpc_td3.with_task_defaults(mpc_td3.Args(env="linear_system", target_policy_noise=0.1)).target_policy_noise == 0.1
+    assert not hasattr(mpc_ddpg.with_task_defaults(mpc_ddpg.Args(env="linear_system")), "target_policy_noise")
+    with pytest.raises(SystemExit, match="--target-policy-noise must be ≥ 0, got -0.1"):
+        mpc_td3.main(mpc_td3.Args(env="linear_system", target_policy_noise=-0.1))
