@@ -8,8 +8,8 @@ step of `checkpoints`. At each kept checkpoint, with its θ, critic and replay b
 - g_dpg: the deterministic policy gradient of the critic, ∇θ mean Q1(s, π_θ(s)) over BATCHES
   replay batches of BATCH_SIZE rows (the actor's loss, the direction of its gradient step),
   in the actor's raw coordinates (θ = exp(raw) for the task's positive groups);
-- d_adam: the direction Adam actually moves raw θ at that point, −m̂ / (√v̂ + ε), from the
-  optimizer state of the checkpoint;
+- d_adam: the direction the θ optimizer actually moves raw θ at that point, −m̂ / (√v̂ + ε), from the
+  optimizer state of the checkpoint (Adam's; with --theta-optimizer shared-scale-adam v̂ is one number);
 - g_fd: ∇ J(θ) by central differences of J, the mean return of EVAL_EPISODES deterministic
   episodes on env seeds FD_SEED, FD_SEED + 1, ... (not the training run's evaluation seeds),
   one raw entry at a time (step FD_STEP, relative for signed entries);

@@ -13,6 +13,7 @@ import envs
 import mpc_ddpg
 import mpc_td3
 import rl_common
+from test_td3_ddpg import TINY
 
 BETAS, EPS = (0.9, 0.999), 1e-8
 
@@ -83,16 +84,13 @@ def test_theta_optimizer_is_a_task_default_and_what_old_models_resume_with():
     assert rl_common.saved_args(saved, mpc_td3.Args).theta_optimizer == "shared-scale-adam"
 
 
-TINY = dict(env="linear_system", seed=2, total_timesteps=160, learning_starts=50, actor_starts=100, batch_size=4,
-            horizon=5, eval_episodes=1, eval_frequency=100, policy_frequency=2, validation_episodes=0)
-
-
 @pytest.mark.parametrize("script", [mpc_td3, mpc_ddpg], ids=["td3", "ddpg"])
 def test_a_run_steps_theta_with_the_chosen_optimizer(script, tmp_path, monkeypatch):
     """The checkpoint's θ optimizer state: one second moment for θ (shared-scale-adam, linear_system's
     default) or one per entry (--theta-optimizer adam); the runs' θ differ."""
     monkeypatch.chdir(tmp_path)
-    results = {name: script.main(script.Args(**TINY, theta_optimizer=name)) for name in rl_common.THETA_OPTIMIZERS}
+    results = {name: script.main(script.Args(env="linear_system", seed=2, theta_optimizer=name, **TINY))
+               for name in rl_common.THETA_OPTIMIZERS}
     for name, result in results.items():
         saved = torch.load(result.outputs["checkpoint (θ, networks)"], weights_only=True)
         state = saved["resume"]["optimizers"]["actor_optimizer"]["state"][0]
